@@ -1,0 +1,19 @@
+"""Options and output helpers shared by the command modules."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import click
+
+from edgevio import fileio
+
+
+def json_option(f):
+    return click.option("--json", "json_path", type=click.Path(dir_okay=False),
+                        default=None, help="Also write the report as JSON to this path.")(f)
+
+
+def emit_json(json_path: str | None, report: dict[str, Any]) -> None:
+    if json_path:
+        fileio.write_json(json_path, report)
