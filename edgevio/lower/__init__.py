@@ -1,0 +1,1 @@
+"""Lowering of QDQ ONNX models into the integer program (edgevio.lower.program)."""

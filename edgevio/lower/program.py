@@ -1,0 +1,210 @@
+"""The integer program: the one artefact both back ends (reference interpreter, C codegen) consume.
+
+A program is an ordered list of integer steps over named tensors. Every tensor carries its
+shape (ONNX layout, batch dimension 1 first), dtype, scale and zero point; every constant is
+already quantized, with its requantization multipliers and shifts (TFLite QuantizeMultiplier).
+Serialized as `program.json` (structure, readable) plus `consts.npz` (constant arrays), and
+round-trips exactly.
+
+Step semantics (x, y int8 unless said; zp = zero point; requant(v, M, s) is
+edgevio.refint.arith.multiply_by_quantized_multiplier with the program's rounding mode;
+clamp to [act_min, act_max] then narrow to int8):
+
+conv        inputs [x (1,C,H,W)], consts weight int8 (Co, C/groups, kh, kw), bias int32 (Co),
+            multiplier int32 (Co), shift int32 (Co). params: strides [sh, sw], pads
+            [top, left, bottom, right], dilations [dh, dw], groups, x_zp, y_zp, act_min, act_max.
+            acc[co] = bias[co] + sum (x_padded - x_zp) * w, where padding holds x_zp
+            (so padded taps contribute 0). y = clamp(requant(acc, M[co], s[co]) + y_zp).
+            1-D convs are lowered with H = 1.
+fc          inputs [x (..., K)], consts weight int8 (N, K), bias int32 (N), multiplier (N),
+            shift (N). params x_zp, y_zp, act_min, act_max. Rows = all leading dims.
+add, sub    inputs [a, b] (numpy broadcasting to y's shape; either may be a const tensor).
+            params a_zp, b_zp, y_zp, left_shift (20), a_mult, a_shift, b_mult, b_shift,
+            y_mult, y_shift, act_min, act_max (TFLite int8 ADD):
+            sa = requant((a - a_zp) << left_shift, a_mult, a_shift), likewise sb;
+            y = clamp(requant(sa +/- sb, y_mult, y_shift) + y_zp).
+mul         inputs [a, b] broadcasting. params a_zp, b_zp, y_zp, y_mult, y_shift, act_min,
+            act_max: y = clamp(requant((a - a_zp) * (b - b_zp), y_mult, y_shift) + y_zp).
+requantize  inputs [x]. params x_zp, y_zp, mult, shift: y = sat8(requant(x - x_zp, M, s) + y_zp).
+concat      inputs [x0, x1, ...], params axis, and per input: zp, mult, shift, (identity flag
+            when the input already has y's scale and zero point). Each input is requantized
+            as `requantize` into y's qparams, then placed along axis.
+lut         inputs [x], consts table int8 (256,): y = table[x + 128]. Every elementwise
+            function of one int8 input (sigmoid, tanh, hardswish, leaky relu, relu with a
+            scale change, ...). Table entries are computed in float64 once, at lowering.
+maxpool     inputs [x (1,C,H,W)], params kernel [kh, kw], strides, pads, dilations.
+            Padded taps are ignored (-inf). y has x's qparams.
+avgpool     inputs [x (1,C,H,W)], params kernel, strides, pads, count_include_pad, x_zp, y_zp,
+            consts multiplier (kh*kw+1,), shift (kh*kw+1,) indexed by the number of taps
+            counted at that position: y = sat8(requant(sum(x - x_zp), M[n], s[n]) + y_zp),
+            M[n], s[n] = quantize_multiplier(x_scale / (y_scale * n)).
+            GlobalAveragePool and ReduceMean over trailing spatial axes lower to this.
+softmax     inputs [x], params axis (last), x_zp, y_zp, y_mult, y_shift; consts exp_table
+            int32 (256,): exp_table[d] = round(exp(-d * x_scale) * 2^16).
+            d = max(x) - x along axis; e = exp_table[d]; S = sum e (int32);
+            p = (e * 2^15 + S // 2) // S (int64, a Q15 probability);
+            y = sat8(requant(p, y_mult, y_shift) + y_zp), y_mult/shift from 2^-15 / y_scale.
+reshape     inputs [x]: y = x with y's shape (pure data movement; same qparams).
+transpose   inputs [x], params perm.
+pad         inputs [x], params pads (ONNX order: begins then ends, per axis), value (int8).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edgevio import fileio
+from edgevio.errors import UserError
+
+PROGRAM_VERSION = 1
+STEP_OPS = (
+    "conv", "fc", "add", "sub", "mul", "requantize", "concat", "lut", "maxpool", "avgpool",
+    "softmax", "reshape", "transpose", "pad",
+)
+DTYPES = ("int8", "int32")
+
+
+@dataclass
+class Tensor:
+    """A named int8/int32 tensor. kind: input | output | activation | const."""
+
+    name: str
+    shape: tuple[int, ...]
+    dtype: str = "int8"
+    scale: float = 1.0
+    zero_point: int = 0
+    kind: str = "activation"
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.shape, dtype=np.int64)) if self.shape else 1
+
+    @property
+    def nbytes(self) -> int:
+        return self.size * (1 if self.dtype == "int8" else 4)
+
+    def to_json(self) -> dict[str, Any]:
+        return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype,
+                "scale": float(self.scale), "zero_point": int(self.zero_point), "kind": self.kind}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Tensor":
+        return cls(d["name"], tuple(int(v) for v in d["shape"]), d["dtype"], float(d["scale"]),
+                   int(d["zero_point"]), d["kind"])
+
+
+@dataclass
+class Step:
+    """One integer operation. `consts` maps a role (e.g. "weight") to a key in Program.consts."""
+
+    op: str
+    name: str
+    inputs: list[str]
+    outputs: list[str]
+    params: dict[str, Any] = field(default_factory=dict)
+    consts: dict[str, str] = field(default_factory=dict)
+    source: str = ""  # the ONNX node(s) this step came from, for reports
+
+    def to_json(self) -> dict[str, Any]:
+        return {"op": self.op, "name": self.name, "inputs": list(self.inputs),
+                "outputs": list(self.outputs), "params": _jsonable(self.params),
+                "consts": dict(self.consts), "source": self.source}
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> "Step":
+        return cls(d["op"], d["name"], list(d["inputs"]), list(d["outputs"]), dict(d["params"]),
+                   dict(d["consts"]), d.get("source", ""))
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, dict):
+        return {k: _jsonable(x) for k, x in v.items()}
+    if isinstance(v, (list, tuple)):
+        return [_jsonable(x) for x in v]
+    if isinstance(v, np.integer):
+        return int(v)
+    if isinstance(v, np.floating):
+        return float(v)
+    if isinstance(v, np.ndarray):
+        return _jsonable(v.tolist())
+    return v
+
+
+@dataclass
+class Program:
+    """Ordered integer steps plus tensor table; inputs/outputs are the model's I/O (int8)."""
+
+    tensors: dict[str, Tensor]
+    steps: list[Step]
+    inputs: list[str]
+    outputs: list[str]
+    consts: dict[str, np.ndarray] = field(default_factory=dict)
+    rounding: str = "double"
+    # Float I/O of the original model: name -> int8 tensor name it is (de)quantized to/from.
+    float_inputs: dict[str, str] = field(default_factory=dict)
+    float_outputs: dict[str, str] = field(default_factory=dict)
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def tensor(self, name: str) -> Tensor:
+        return self.tensors[name]
+
+    def to_json(self) -> dict[str, Any]:
+        return {
+            "version": PROGRAM_VERSION,
+            "rounding": self.rounding,
+            "inputs": list(self.inputs),
+            "outputs": list(self.outputs),
+            "float_inputs": dict(self.float_inputs),
+            "float_outputs": dict(self.float_outputs),
+            "tensors": [self.tensors[k].to_json() for k in self.tensors],
+            "steps": [s.to_json() for s in self.steps],
+            "consts": {k: {"dtype": str(v.dtype), "shape": list(v.shape)} for k, v in sorted(self.consts.items())},
+            "meta": _jsonable(self.meta),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any], consts: dict[str, np.ndarray]) -> "Program":
+        if d.get("version") != PROGRAM_VERSION:
+            raise UserError(f"integer program version {d.get('version')!r} is not supported (expected {PROGRAM_VERSION}).")
+        tensors = {t["name"]: Tensor.from_json(t) for t in d["tensors"]}
+        prog = cls(tensors, [Step.from_json(s) for s in d["steps"]], list(d["inputs"]), list(d["outputs"]),
+                   {}, d["rounding"], dict(d["float_inputs"]), dict(d["float_outputs"]), dict(d.get("meta", {})))
+        for key, info in d["consts"].items():
+            if key not in consts:
+                raise UserError(f"integer program constant {key!r} is missing from the .npz file.")
+            arr = consts[key]
+            if str(arr.dtype) != info["dtype"] or list(arr.shape) != info["shape"]:
+                raise UserError(f"integer program constant {key!r} has dtype/shape {arr.dtype}{arr.shape}, expected {info['dtype']}{tuple(info['shape'])}.")
+            prog.consts[key] = arr
+        return prog
+
+    def save(self, directory: str | Path) -> None:
+        """Write program.json and consts.npz into `directory` (each atomically)."""
+        directory = Path(directory)
+        fileio.write_text(directory / "program.json", json.dumps(self.to_json(), indent=1, sort_keys=True) + "\n")
+        fileio.write_npz(directory / "consts.npz", self.consts)
+
+    @classmethod
+    def load(cls, directory: str | Path) -> "Program":
+        directory = Path(directory)
+        path = directory / "program.json"
+        if not path.is_file():
+            raise UserError(f"{path} does not exist: not an edgevio integer program directory.")
+        try:
+            d = json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise UserError(f"{path} is not valid JSON ({exc}).") from None
+        return cls.from_json(d, fileio.read_npz(directory / "consts.npz", "integer program constants"))
+
+    def summary(self) -> dict[str, Any]:
+        ops: dict[str, int] = {}
+        for s in self.steps:
+            ops[s.op] = ops.get(s.op, 0) + 1
+        weights = sum(int(v.nbytes) for v in self.consts.values())
+        return {"steps": len(self.steps), "ops": ops, "const_bytes": weights, "rounding": self.rounding}
