@@ -1,0 +1,72 @@
+/* QEMU mps3-an547 memory map (REFERENCE.md sec. 4). Code and vectors in ITCM, weights in
+ * QSPI (read-only at run time, like the STM32N6's external flash), data/bss/stack in DTCM,
+ * the activation arena and the newlib heap in SRAM2. */
+MEMORY
+{
+    ITCM  (rx)  : ORIGIN = 0x00000000, LENGTH = 512K
+    SRAM  (rwx) : ORIGIN = 0x01000000, LENGTH = 2M
+    DTCM  (rw)  : ORIGIN = 0x20000000, LENGTH = 512K
+    SRAM2 (rw)  : ORIGIN = 0x21000000, LENGTH = 4M
+    QSPI  (r)   : ORIGIN = 0x28000000, LENGTH = 8M
+}
+
+ENTRY(Reset_Handler)
+
+SECTIONS
+{
+    .text :
+    {
+        KEEP(*(.vectors))
+        *(.text*)
+        *(.rodata*)
+        KEEP(*(.init))
+        KEEP(*(.fini))
+        . = ALIGN(4);
+    } > ITCM
+
+    .ARM.exidx : { *(.ARM.exidx* .gnu.linkonce.armexidx.*) } > ITCM
+
+    .edgevio_weights (READONLY) :
+    {
+        . = ALIGN(16);
+        KEEP(*(.edgevio_weights*))
+        . = ALIGN(16);
+    } > QSPI
+
+    .data :
+    {
+        . = ALIGN(4);
+        __data_start__ = .;
+        *(.data*)
+        . = ALIGN(4);
+        __data_end__ = .;
+    } > DTCM AT > ITCM
+    __data_load__ = LOADADDR(.data);
+
+    .bss (NOLOAD) :
+    {
+        . = ALIGN(4);
+        __bss_start__ = .;
+        *(.bss*)
+        *(COMMON)
+        . = ALIGN(4);
+        __bss_end__ = .;
+    } > DTCM
+
+    .edgevio_arena (NOLOAD) :
+    {
+        . = ALIGN(16);
+        *(.edgevio_arena*)
+    } > SRAM2
+
+    .heap (NOLOAD) :
+    {
+        . = ALIGN(8);
+        end = .;
+        __end__ = .;
+        . = . + 0x100000;
+        __HeapLimit = .;
+    } > SRAM2
+
+    __stack_top__ = ORIGIN(DTCM) + LENGTH(DTCM);
+}
