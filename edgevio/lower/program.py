@@ -47,6 +47,13 @@ softmax     inputs [x], params axis (last), x_zp, y_zp, y_mult, y_shift; consts 
 reshape     inputs [x]: y = x with y's shape (pure data movement; same qparams).
 transpose   inputs [x], params perm.
 pad         inputs [x], params pads (ONNX order: begins then ends, per axis), value (int8).
+slice       inputs [x], params starts, ends, steps: one entry per axis of x, normalized
+            (0 <= start, end <= dim, step >= 1): y = x[start:end:step, ...].
+
+conv, maxpool and avgpool also carry x_shape4 / y_shape4: the (1, C, H, W) view of x and y
+(1-D: H = 1); reshape y to the y tensor's shape afterwards. The tensor table holds every
+const operand of add/sub/mul/concat as a tensor of kind "const" whose data is
+Program.consts[tensor name]; step-private constants (weights, tables) are only in consts.
 """
 
 from __future__ import annotations
@@ -65,7 +72,7 @@ from edgevio.errors import UserError
 PROGRAM_VERSION = 1
 STEP_OPS = (
     "conv", "fc", "add", "sub", "mul", "requantize", "concat", "lut", "maxpool", "avgpool",
-    "softmax", "reshape", "transpose", "pad",
+    "softmax", "reshape", "transpose", "pad", "slice",
 )
 DTYPES = ("int8", "int32")
 
@@ -145,7 +152,7 @@ class Program:
     inputs: list[str]
     outputs: list[str]
     consts: dict[str, np.ndarray] = field(default_factory=dict)
-    rounding: str = "double"
+    rounding: str = "single"  # see edgevio.refint.arith.DEFAULT_ROUNDING
     # Float I/O of the original model: name -> int8 tensor name it is (de)quantized to/from.
     float_inputs: dict[str, str] = field(default_factory=dict)
     float_outputs: dict[str, str] = field(default_factory=dict)

@@ -21,6 +21,11 @@ import numpy as np
 INT32_MIN = -(2**31)
 INT32_MAX = 2**31 - 1
 ROUNDING_MODES = ("double", "single")
+# edgevio's default. "double" is the TFLite-Micro / CMSIS-NN default build; "single" rounds
+# once, so it agrees with the QDQ model's own definition (onnxruntime): measured on the test
+# models, >= 99.7% of final outputs identical with single rounding against 93-96% with double,
+# whose second rounding compounds layer after layer (README, "Rounding").
+DEFAULT_ROUNDING = "single"
 
 
 def quantize_multiplier(real: float) -> tuple[int, int]:

@@ -1,0 +1,109 @@
+"""Small ONNX helpers shared by the quantizer and the lowering: loading with clear errors,
+attribute access, initializer and shape maps."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+from onnx import numpy_helper
+
+from edgevio.errors import UserError
+
+
+def load_model(path: str | Path | onnx.ModelProto, what: str = "model") -> onnx.ModelProto:
+    """Load and structurally check an ONNX file; any failure is one UserError sentence."""
+    if isinstance(path, onnx.ModelProto):
+        return path
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{what} file {path} does not exist.")
+    data = path.read_bytes()
+    if not data:
+        raise UserError(f"{what} file {path} is empty.")
+    try:
+        model = onnx.load_model_from_string(data)
+    except Exception:
+        raise UserError(f"{what} file {path} is not an ONNX model (it does not parse as an ONNX protobuf; truncated or another format?).") from None
+    if not model.graph.node and not model.graph.output:
+        raise UserError(f"{what} file {path} is not an ONNX model (no graph found; truncated or another format?).")
+    try:
+        onnx.checker.check_model(model)
+    except Exception as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise UserError(f"{what} file {path} is not a valid ONNX model: {first}") from None
+    return model
+
+
+def attr(node: onnx.NodeProto, name: str, default: Any = None) -> Any:
+    for a in node.attribute:
+        if a.name == name:
+            return onnx.helper.get_attribute_value(a)
+    return default
+
+
+def attr_str(node: onnx.NodeProto, name: str, default: str) -> str:
+    v = attr(node, name, None)
+    if v is None:
+        return default
+    return v.decode() if isinstance(v, bytes) else str(v)
+
+
+def initializers(model: onnx.ModelProto) -> dict[str, np.ndarray]:
+    """Initializers plus the values of Constant nodes, as numpy arrays."""
+    out = {init.name: numpy_helper.to_array(init) for init in model.graph.initializer}
+    for node in model.graph.node:
+        if node.op_type == "Constant" and node.output:
+            value = attr(node, "value")
+            if value is not None:
+                out[node.output[0]] = numpy_helper.to_array(value)
+            elif attr(node, "value_float") is not None:
+                out[node.output[0]] = np.array(attr(node, "value_float"), dtype=np.float32)
+            elif attr(node, "value_floats") is not None:
+                out[node.output[0]] = np.array(attr(node, "value_floats"), dtype=np.float32)
+            elif attr(node, "value_int") is not None:
+                out[node.output[0]] = np.array(attr(node, "value_int"), dtype=np.int64)
+            elif attr(node, "value_ints") is not None:
+                out[node.output[0]] = np.array(attr(node, "value_ints"), dtype=np.int64)
+    return out
+
+
+def static_shapes(model: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
+    """Shapes of every tensor whose dimensions are all known after ONNX shape inference."""
+    try:
+        inferred = onnx.shape_inference.infer_shapes(model, strict_mode=False, data_prop=True)
+    except Exception:
+        inferred = model
+    shapes: dict[str, tuple[int, ...]] = {}
+    for vi in list(inferred.graph.input) + list(inferred.graph.value_info) + list(inferred.graph.output):
+        tt = vi.type.tensor_type
+        if not tt.HasField("shape"):
+            continue
+        dims = []
+        for d in tt.shape.dim:
+            if d.HasField("dim_value") and d.dim_value > 0:
+                dims.append(int(d.dim_value))
+            else:
+                dims = None
+                break
+        if dims is not None:
+            shapes[vi.name] = tuple(dims)
+    for init in inferred.graph.initializer:
+        shapes[init.name] = tuple(int(d) for d in init.dims)
+    return shapes
+
+
+def graph_inputs(model: onnx.ModelProto) -> list[onnx.ValueInfoProto]:
+    """Real inputs: graph inputs that are not initializers (older exporters list both)."""
+    inits = {i.name for i in model.graph.initializer}
+    return [vi for vi in model.graph.input if vi.name not in inits]
+
+
+def elem_type(vi: onnx.ValueInfoProto) -> int:
+    return vi.type.tensor_type.elem_type
+
+
+def node_label(node: onnx.NodeProto) -> str:
+    return f"{node.op_type} node {node.name!r}" if node.name else f"{node.op_type} node producing {node.output[0]!r}"

@@ -1,0 +1,1 @@
+"""The integer reference interpreter: the specification of every integer step."""

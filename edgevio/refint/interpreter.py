@@ -1,0 +1,153 @@
+"""Run an integer program on int8 inputs, exactly: the reference the firmware must match.
+
+Samples are on the first axis. When every tensor keeps the batch dimension (1) first and
+no step moves it, all samples run at once (vectorized); otherwise sample by sample.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from edgevio.errors import UserError
+from edgevio.lower.program import Program, Step
+from edgevio.refint import kernels as K
+
+
+def _moves_batch(prog: Program, step: Step) -> bool:
+    p = step.params
+    shapes = [prog.tensors[n].shape for n in step.inputs + step.outputs if prog.tensors[n].kind != "const"]
+    if any(len(s) == 0 or s[0] != 1 for s in shapes):
+        return True
+    if step.op == "transpose" and p["perm"][0] != 0:
+        return True
+    if step.op in ("concat", "softmax") and p["axis"] % len(shapes[-1]) == 0:
+        return True
+    if step.op == "pad" and (p["pads"][0] or p["pads"][len(shapes[0])]):
+        return True
+    return False
+
+
+def is_batch_vectorizable(prog: Program) -> bool:
+    return not any(_moves_batch(prog, s) for s in prog.steps)
+
+
+def _runtime_shape(shape: tuple[int, ...], n: int | None) -> tuple[int, ...]:
+    return shape if n is None else (n,) + tuple(shape[1:])
+
+
+def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None) -> None:
+    """Run every step; n is the batch size in vectorized mode, None in per-sample mode."""
+    rounding = prog.rounding
+    for step in prog.steps:
+        p = step.params
+        c = {role: prog.consts[key] for role, key in step.consts.items()}
+        xs = [env[name] for name in step.inputs]
+        y_shape = _runtime_shape(prog.tensors[step.outputs[0]].shape, n)
+        op = step.op
+        if op == "conv":
+            x4 = xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n))
+            y = K.conv(x4, c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
+        elif op == "fc":
+            y = K.fc(xs[0], c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
+        elif op in ("add", "sub"):
+            y = K.add_sub(xs[0], xs[1], p, rounding, subtract=(op == "sub"))
+        elif op == "mul":
+            y = K.mul(xs[0], xs[1], p, rounding)
+        elif op == "requantize":
+            y = K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding)
+        elif op == "concat":
+            y = K.concat(xs, p, rounding)
+        elif op == "lut":
+            y = K.lut(xs[0], c["table"])
+        elif op == "maxpool":
+            y = K.maxpool(xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n)), p)
+        elif op == "avgpool":
+            x4 = xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n))
+            y = K.avgpool(x4, c["multiplier"], c["shift"], p, rounding)
+        elif op == "softmax":
+            y = K.softmax(xs[0], c["exp_table"], p, rounding)
+        elif op == "reshape":
+            y = xs[0]
+        elif op == "transpose":
+            y = np.transpose(xs[0], p["perm"])
+        elif op == "pad":
+            y = K.pad(xs[0], p)
+        elif op == "slice":
+            sp = dict(p)
+            if n is not None:  # batch axis is never sliced in vectorized mode
+                sp = {**p, "starts": [0] + p["starts"][1:], "ends": [n] + p["ends"][1:], "steps": [1] + p["steps"][1:]}
+            y = K.slice_(xs[0], sp)
+        else:
+            raise UserError(f"integer step {step.name!r} has op {op!r}, which the reference interpreter does not know.")
+        env[step.outputs[0]] = np.ascontiguousarray(y.reshape(y_shape), dtype=np.int8)
+
+
+def _const_env(prog: Program) -> dict[str, np.ndarray]:
+    """Const operands; numpy broadcasting lines them up with batched operands."""
+    return {name: prog.consts[name] for name, t in prog.tensors.items() if t.kind == "const"}
+
+
+def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
+    """Validate names, dtypes and shapes; return the number of samples."""
+    counts = set()
+    for name in prog.inputs:
+        if name not in inputs:
+            raise UserError(f"input {name!r} of the integer program is missing (got {sorted(inputs)}).")
+        arr = inputs[name]
+        want = prog.tensors[name].shape
+        if arr.dtype != np.int8:
+            raise UserError(f"input {name!r} has dtype {arr.dtype}, expected int8.")
+        if tuple(arr.shape[1:]) != tuple(want[1:]):
+            raise UserError(f"input {name!r} has per-sample shape {tuple(arr.shape[1:])}, expected {tuple(want[1:])}.")
+        counts.add(arr.shape[0])
+    if len(counts) != 1:
+        raise UserError(f"inputs disagree on the number of samples: {sorted(counts)}.")
+    return counts.pop()
+
+
+def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = False) -> dict[str, np.ndarray]:
+    """Execute `prog` on int8 inputs (samples first). Returns the outputs, or every tensor."""
+    n = check_inputs(prog, inputs)
+    if is_batch_vectorizable(prog):
+        env = _const_env(prog)
+        env.update({k: np.asarray(inputs[k]) for k in prog.inputs})
+        _execute(prog, env, n)
+        names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
+        return {k: env[k] for k in names}
+    per_sample: list[dict[str, np.ndarray]] = []
+    for i in range(n):
+        env = _const_env(prog)
+        env.update({k: np.asarray(inputs[k][i]).reshape(prog.tensors[k].shape) for k in prog.inputs})
+        _execute(prog, env, None)
+        per_sample.append(env)
+    names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
+    result = {}
+    for k in names:
+        stacked = np.stack([env[k] for env in per_sample])
+        shape = prog.tensors[k].shape
+        result[k] = stacked.reshape((n,) + tuple(shape[1:])) if shape[:1] == (1,) else stacked
+    return result
+
+
+def quantize_inputs(prog: Program, float_inputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """Float model inputs -> int8 program inputs, as QuantizeLinear does (round half to even)."""
+    out = {}
+    for fname, qname in prog.float_inputs.items():
+        if fname not in float_inputs:
+            raise UserError(f"model input {fname!r} is missing from the inputs (got {sorted(float_inputs)}).")
+        t = prog.tensors[qname]
+        x = np.asarray(float_inputs[fname], dtype=np.float32)
+        if tuple(x.shape[1:]) != tuple(t.shape[1:]):
+            raise UserError(f"model input {fname!r} has per-sample shape {tuple(x.shape[1:])}, expected {tuple(t.shape[1:])}.")
+        q = np.rint(x / np.float32(t.scale)) + t.zero_point
+        out[qname] = np.clip(q, -128, 127).astype(np.int8)
+    return out
+
+
+def dequantize_outputs(prog: Program, int8_outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """int8 program outputs -> float model outputs (scale * (q - zp)), keyed by float name."""
+    out = {}
+    for fname, qname in prog.float_outputs.items():
+        t = prog.tensors[qname]
+        out[fname] = ((int8_outputs[qname].astype(np.float32) - t.zero_point) * np.float32(t.scale)).astype(np.float32)
+    return out
