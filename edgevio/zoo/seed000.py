@@ -1,0 +1,96 @@
+"""Seed 000: attention-based event-camera VIO for the STM32N6 NPU (Barone et al.).
+
+Input window (B, T=50, C=17): 4 event features (x, y, t, p), 6 IMU (ax, ay, az, gx, gy, gz),
+7 previous pose (px, py, pz, qx, qy, qz, qw), all standard-scaled. Output: 7 values, absolute
+position in metres and a quaternion in xyzw order, normalized with eps = 1e-7 (eq. 1).
+
+Architecture (section III, Table V best config): 1x1-conv embedding 17 -> 32, learned
+positional encoding, stacked encoder blocks with convolutional self-attention (CSA, dw
+kernel 5), BatchNorm, ff_dim 136, global max pooling, 7-layer MLP head
+128-96-128-256-128-32-96, then 7 outputs. Table V does not mark num_blocks, ff_dim or the
+positional-encoding choice; one block, ff_dim 136 and a learned encoding reproduce the
+paper's figures: 119,809 float weights including BatchNorm statistics = 468.0 KiB
+(paper: ~468 KiB) and ~120.5 KiB as int8 weights + int32 biases (paper: 120.61 KiB).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from edgevio.zoo.blocks import ConvSelfAttention, EncoderBlock, SoftmaxSelfAttention
+from edgevio.zoo.postprocess import QUAT_EPS, normalize_pose
+
+PAPER_MLP = (128, 96, 128, 256, 128, 32, 96)
+
+
+class Seed000VIO(nn.Module):
+    """CSA (or softmax) transformer VIO regressor; see the module docstring."""
+
+    input_names = ("window",)
+    output_names = ("pose",)
+
+    def __init__(self, seq_len: int = 50, in_channels: int = 17, embedding_dim: int = 32,
+                 num_blocks: int = 1, ff_dim: int = 136, dw_kernel_size: int = 5,
+                 mlp_dims: tuple[int, ...] = PAPER_MLP, pooling: str = "max",
+                 positional_encoding: bool = True, dropout: float = 0.2,
+                 mlp_dropout: float = 0.3, use_batch_norm: bool = True,
+                 attention: str = "csa", num_heads: int = 2, eps: float = QUAT_EPS):
+        super().__init__()
+        if attention not in ("csa", "softmax"):
+            raise ValueError(f"attention must be 'csa' or 'softmax', got {attention!r}")
+        if pooling not in ("max", "avg", "none"):
+            raise ValueError(f"pooling must be max, avg or none, got {pooling!r}")
+        self.seq_len, self.in_channels, self.eps = seq_len, in_channels, eps
+        dim = embedding_dim or in_channels  # Table V: embedding_dim 0 = no embedding
+        self.embed = nn.Conv1d(in_channels, dim, 1) if embedding_dim else nn.Identity()
+        self.pos = nn.Parameter(torch.zeros(1, dim, seq_len)) if positional_encoding else None
+        if self.pos is not None:
+            nn.init.normal_(self.pos, std=0.02)
+
+        def make_attention() -> nn.Module:
+            if attention == "csa":
+                return ConvSelfAttention(dim, seq_len, dw_kernel_size)
+            return SoftmaxSelfAttention(dim, num_heads)
+
+        self.blocks = nn.Sequential(*[EncoderBlock(dim, ff_dim, make_attention(), dropout, use_batch_norm)
+                                      for _ in range(num_blocks)])
+        # Pooling as a MaxPool/AveragePool over the whole window: a native NPU op,
+        # where ReduceMax is only conditionally mapped.
+        if pooling == "max":
+            self.pool = nn.Sequential(nn.MaxPool1d(seq_len), nn.Flatten())
+            width = dim
+        elif pooling == "avg":
+            self.pool = nn.Sequential(nn.AvgPool1d(seq_len), nn.Flatten())
+            width = dim
+        else:
+            self.pool = nn.Flatten()
+            width = dim * seq_len
+        layers: list[nn.Module] = []
+        for h in mlp_dims:
+            layers += [nn.Linear(width, h), nn.ReLU(), nn.Dropout(mlp_dropout)]
+            width = h
+        layers.append(nn.Linear(width, 7))
+        self.head = nn.Sequential(*layers)
+
+    @property
+    def input_spec(self) -> list[tuple[str, tuple[int, ...]]]:
+        return [("window", (1, self.seq_len, self.in_channels))]
+
+    def forward_raw(self, window: torch.Tensor) -> torch.Tensor:
+        """(B, T, C) -> (B, 7) with an unnormalized quaternion: the deployed graph."""
+        x = self.embed(window.transpose(1, 2))
+        if self.pos is not None:
+            x = x + self.pos
+        return self.head(self.pool(self.blocks(x)))
+
+    def postprocess(self, raw: torch.Tensor) -> torch.Tensor:
+        return normalize_pose(raw, self.eps)
+
+    def forward(self, window: torch.Tensor) -> torch.Tensor:
+        return self.postprocess(self.forward_raw(window))
+
+
+# The MCU variant: same layer types and depth of attention, a narrower head (~21K
+# parameters, ~22 KB int8) so it trains in minutes on two CPU cores.
+MCU_KWARGS = dict(embedding_dim=32, ff_dim=64, mlp_dims=(64, 64, 32), dropout=0.1, mlp_dropout=0.1)
