@@ -1,0 +1,28 @@
+"""`edgevio evaluate`: ATE/ARE/RPE (and KITTI t_rel/r_rel) of an estimate against a reference."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+
+
+@click.command("evaluate")
+@click.option("--ref", "ref", required=True, type=click.Path(dir_okay=False), help="Reference (ground-truth) trajectory file.")
+@click.option("--est", "est", required=True, type=click.Path(dir_okay=False), help="Estimated trajectory file.")
+@click.option("--format", "fmt", type=click.Choice(["tum", "euroc", "kitti"]), default="tum", show_default=True,
+              help="File format: tum 't x y z qx qy qz qw'; euroc ground-truth csv (q w first); kitti 3x4 poses.")
+@click.option("--est-format", "est_fmt", type=click.Choice(["tum", "euroc", "kitti"]), default=None,
+              help="Format of --est if it differs from --format (e.g. EuRoC reference, TUM estimate).")
+@click.option("--align", type=click.Choice(["se3", "sim3", "none"]), default="se3", show_default=True,
+              help="Umeyama alignment of the estimate onto the reference before ATE/RPE.")
+@click.option("--delta", type=int, default=1, show_default=True, help="RPE pose-pair distance in frames.")
+@click.option("--max-diff", type=float, default=0.01, show_default=True, help="Max timestamp difference (s) for association.")
+@json_option
+def command(ref, est, fmt, est_fmt, align, delta, max_diff, json_path):
+    """Trajectory error of EST against REF, with evo's definitions (ATE/ARE/RPE RMSE)."""
+    from edgevio.metrics.evaluate import evaluate_files, render_summary
+
+    report = evaluate_files(ref, est, fmt=fmt, est_fmt=est_fmt, align=align, delta=delta, max_diff=max_diff)
+    click.echo(render_summary(report))
+    emit_json(json_path, report)
