@@ -1,0 +1,28 @@
+"""edgevio quantize MODEL.onnx --calib CALIB.npz -o MODEL.q.onnx"""
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+
+
+@click.command("quantize")
+@click.argument("model", type=click.Path(dir_okay=False))
+@click.option("--calib", required=True, type=click.Path(dir_okay=False), help="Calibration .npz: one array per model input, samples first.")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Output QDQ ONNX model.")
+@click.option("--method", type=click.Choice(["minmax", "percentile", "entropy", "mse"]), default="mse", show_default=True,
+              help="Activation range selection (mse measured best on the test models; README).")
+@click.option("--percentile", type=float, default=99.99, show_default=True, help="Percentile for --method percentile.")
+@click.option("--per-tensor", is_flag=True, help="Per-tensor weight scales instead of per-channel.")
+@click.option("--batch", type=int, default=64, show_default=True, help="Calibration batch size (bounds memory).")
+@json_option
+def command(model, calib, output, method, percentile, per_tensor, batch, json_path):
+    """Post-training int8 quantization to QDQ ONNX (ST Neural-ART scheme).
+
+    Symmetric per-channel int8 weights, asymmetric per-tensor int8 activations, int32
+    biases. Prints per-layer scale, zero point and SQNR against the float model.
+    """
+    from edgevio.quant.quantize import format_report, quantize
+
+    report = quantize(model, calib, output, method=method, percentile=percentile, per_tensor=per_tensor, batch=batch)
+    click.echo(format_report(report))
+    emit_json(json_path, report)

@@ -1,0 +1,60 @@
+"""Run a QDQ model on a samples-first .npz with the integer reference or onnxruntime."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edgevio import fileio
+from edgevio.errors import UserError
+from edgevio.refint.arith import DEFAULT_ROUNDING
+
+
+def run_reference(model_path, inputs: dict[str, np.ndarray], rounding: str | None = None) -> dict[str, np.ndarray]:
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
+
+    prog = lower_qdq(model_path, rounding or DEFAULT_ROUNDING)
+    q = run_program(prog, quantize_inputs(prog, inputs))
+    return dequantize_outputs(prog, q)
+
+
+def run_onnxruntime(model_path, inputs: dict[str, np.ndarray], batch: int = 256) -> dict[str, np.ndarray]:
+    """onnxruntime on the QDQ model (basic optimizations: QDQ semantics, no int8 kernel fusion)."""
+    from edgevio.onnxutil import load_model
+    from edgevio.quant.calibrate import BatchRunner
+
+    model = load_model(model_path, "model")
+    names = [o.name for o in model.graph.output]
+    runner = BatchRunner(model, names, batch)
+    missing = [k for k in runner.input_names if k not in inputs]
+    if missing:
+        raise UserError(f"inputs lack model input {missing[0]!r} (got {sorted(inputs)}).")
+    parts: dict[str, list] = {k: [] for k in names}
+    for out in runner.run(inputs):
+        for k in names:
+            parts[k].append(out[k])
+    return {k: np.concatenate(v) for k, v in parts.items()}
+
+
+def infer(model_path: str | Path, inputs_path: str | Path, out_path: str | Path, engine: str = "ref",
+          rounding: str | None = None) -> dict[str, Any]:
+    inputs = fileio.read_npz(inputs_path, "inputs")
+    from edgevio.onnxutil import load_model
+    from edgevio.quant.calibrate import check_calibration
+
+    model = load_model(model_path, "model")
+    n = check_calibration(model, inputs, str(inputs_path))
+    t0 = time.perf_counter()
+    if engine == "ref":
+        outputs = run_reference(model, inputs, rounding)
+    elif engine == "ort":
+        outputs = run_onnxruntime(model, inputs)
+    else:
+        raise UserError(f"engine {engine!r} is not one of ref, ort.")
+    seconds = time.perf_counter() - t0
+    fileio.write_npz(out_path, outputs)
+    return {"engine": engine, "samples": n, "outputs": {k: list(v.shape) for k, v in outputs.items()}, "seconds": seconds}

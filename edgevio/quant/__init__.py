@@ -1,0 +1,1 @@
+"""int8 post-training quantization to QDQ ONNX (edgevio.quant.quantize.quantize)."""

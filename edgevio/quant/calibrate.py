@@ -1,0 +1,248 @@
+"""Streaming activation statistics for calibration, with memory independent of the set size.
+
+The float model runs in onnxruntime with the tensors to calibrate exposed as outputs, one
+batch at a time; each batch updates per-tensor statistics and is dropped. MinMax needs one
+pass. Histogram methods (percentile, entropy, mse) take a second pass over fixed-range
+histograms (2048 bins spanning the first pass's min..max), so nothing grows with the set.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Iterator
+
+import numpy as np
+import onnx
+
+from edgevio.errors import UserError
+from edgevio.onnxutil import graph_inputs
+
+METHODS = ("minmax", "percentile", "entropy", "mse")
+BINS = 2048
+
+
+@dataclass
+class TensorStats:
+    lo: float = np.inf
+    hi: float = -np.inf
+    hist: np.ndarray | None = None
+    edges: tuple[float, float] | None = None
+    # SQNR accumulators are filled elsewhere; kept here for one record per tensor
+    extra: dict = field(default_factory=dict)
+
+    def update_minmax(self, a: np.ndarray) -> None:
+        if a.size:
+            self.lo = min(self.lo, float(a.min()))
+            self.hi = max(self.hi, float(a.max()))
+
+    def start_histogram(self) -> None:
+        lo, hi = min(self.lo, 0.0), max(self.hi, 0.0)
+        if hi - lo < 1e-12:
+            hi = lo + 1e-12
+        self.edges = (lo, hi)
+        self.hist = np.zeros(BINS, dtype=np.int64)
+
+    def update_histogram(self, a: np.ndarray) -> None:
+        lo, hi = self.edges
+        idx = ((a.ravel().astype(np.float64) - lo) * (BINS / (hi - lo))).astype(np.int64)
+        np.clip(idx, 0, BINS - 1, out=idx)
+        self.hist += np.bincount(idx, minlength=BINS)
+
+
+def batchable_model(model: onnx.ModelProto) -> onnx.ModelProto | None:
+    """The model with a symbolic batch dimension, or None when its graph hard-codes batch 1."""
+    m = onnx.ModelProto()
+    m.CopyFrom(model)
+    del m.graph.value_info[:]
+    for vi in list(m.graph.input) + list(m.graph.output):
+        dims = vi.type.tensor_type.shape.dim
+        if len(dims) and dims[0].dim_value == 1:
+            dims[0].ClearField("dim_value")
+            dims[0].dim_param = "batch"
+    return m
+
+
+def _session(model: onnx.ModelProto):
+    import onnxruntime as ort
+
+    so = ort.SessionOptions()
+    # Basic only: higher levels fuse QDQ into x86 int8 kernels that can saturate (u8s8).
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    so.log_severity_level = 3
+    so.intra_op_num_threads = 2
+    return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
+
+
+class BatchRunner:
+    """Runs a model on samples-first arrays, in batches when the graph allows it."""
+
+    def __init__(self, model: onnx.ModelProto, outputs: list[str], batch: int = 64):
+        m = onnx.ModelProto()
+        m.CopyFrom(model)
+        have = {o.name for o in m.graph.output}
+        for name in outputs:
+            if name not in have:
+                m.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
+        self.outputs = outputs
+        self.input_names = [vi.name for vi in graph_inputs(m)]
+        self.batch = 1
+        self.sess = _session(m)
+        dyn = batchable_model(m)
+        if batch > 1 and dyn is not None:
+            try:
+                sess = _session(dyn)
+                probe = {vi.name: np.zeros([2] + [d.dim_value for d in vi.type.tensor_type.shape.dim[1:]], np.float32)
+                         for vi in graph_inputs(m)}
+                got = sess.run(outputs, probe)
+                if all(g.shape[:1] == (2,) for g in got):
+                    self.sess, self.batch = sess, batch
+            except Exception:
+                pass  # the graph hard-codes batch 1 (a Reshape to (1, ...)): run sample by sample
+
+    def run(self, data: dict[str, np.ndarray]) -> Iterator[dict[str, np.ndarray]]:
+        n = len(next(iter(data.values())))
+        for start in range(0, n, self.batch):
+            feed = {k: np.ascontiguousarray(data[k][start:start + self.batch], dtype=np.float32) for k in self.input_names}
+            yield dict(zip(self.outputs, self.sess.run(self.outputs, feed)))
+
+
+def check_calibration(model: onnx.ModelProto, calib: dict[str, np.ndarray], path: str) -> int:
+    """Arrays must match the model's inputs by name and per-sample shape; returns N."""
+    counts = set()
+    for vi in graph_inputs(model):
+        if vi.name not in calib:
+            raise UserError(f"calibration file {path} has no array for model input {vi.name!r} (it has: {', '.join(sorted(calib)) or 'nothing'}).")
+        want = tuple(d.dim_value for d in vi.type.tensor_type.shape.dim[1:])
+        arr = calib[vi.name]
+        if arr.ndim == 0 or tuple(arr.shape[1:]) != want:
+            raise UserError(f"calibration array {vi.name!r} in {path} has per-sample shape {tuple(arr.shape[1:])}, but the model input expects {want} (samples first).")
+        if arr.dtype.kind not in "fiu":
+            raise UserError(f"calibration array {vi.name!r} in {path} has dtype {arr.dtype}; expected numbers.")
+        if not np.all(np.isfinite(arr)):
+            raise UserError(f"calibration array {vi.name!r} in {path} contains NaN or infinite values.")
+        counts.add(arr.shape[0])
+    if len(counts) != 1 or 0 in counts:
+        raise UserError(f"calibration arrays in {path} disagree on the number of samples or are empty: {sorted(counts)}.")
+    return counts.pop()
+
+
+def collect(model: onnx.ModelProto, tensors: list[str], calib: dict[str, np.ndarray], method: str,
+            batch: int = 64) -> dict[str, TensorStats]:
+    """Per-tensor statistics for `tensors` (graph inputs included) over the calibration set."""
+    float_inputs = [vi.name for vi in graph_inputs(model)]
+    inner = [t for t in tensors if t not in float_inputs]
+    runner = BatchRunner(model, inner, batch)
+    stats = {t: TensorStats() for t in tensors}
+
+    def batches():
+        for out in runner.run(calib):
+            yield out
+
+    n = len(next(iter(calib.values())))
+    for start in range(0, n, max(runner.batch, 256)):
+        for t in float_inputs:
+            if t in stats:
+                stats[t].update_minmax(np.asarray(calib[t][start:start + max(runner.batch, 256)], dtype=np.float32))
+    for out in batches():
+        for t in inner:
+            stats[t].update_minmax(out[t])
+    if method != "minmax":
+        for s in stats.values():
+            s.start_histogram()
+        for start in range(0, n, 256):
+            for t in float_inputs:
+                if t in stats:
+                    stats[t].update_histogram(np.asarray(calib[t][start:start + 256], dtype=np.float32))
+        for out in batches():
+            for t in inner:
+                stats[t].update_histogram(out[t])
+    return stats
+
+
+# ---- range selection ---------------------------------------------------------------------
+
+def _centers(s: TensorStats) -> np.ndarray:
+    lo, hi = s.edges
+    width = (hi - lo) / BINS
+    return lo + (np.arange(BINS) + 0.5) * width
+
+
+def range_for(s: TensorStats, method: str, percentile: float) -> tuple[float, float]:
+    """The real interval [lo, hi] that int8 levels -128..127 will span."""
+    if not np.isfinite(s.lo):
+        return 0.0, 1.0
+    if method == "minmax" or s.hist is None or s.hist.sum() == 0:
+        return s.lo, s.hi
+    if method == "percentile":
+        return _percentile_range(s, percentile)
+    if method == "mse":
+        return _mse_range(s)
+    if method == "entropy":
+        return _entropy_range(s)
+    raise UserError(f"calibration method {method!r} is not one of {', '.join(METHODS)}.")
+
+
+def _percentile_range(s: TensorStats, p: float) -> tuple[float, float]:
+    cdf = np.cumsum(s.hist) / s.hist.sum()
+    lo_e, hi_e = s.edges
+    width = (hi_e - lo_e) / BINS
+    tail = (100.0 - p) / 100.0
+    lo_bin = int(np.searchsorted(cdf, tail, side="left"))
+    hi_bin = int(np.searchsorted(cdf, 1.0 - tail, side="left"))
+    lo = lo_e + lo_bin * width if s.lo < 0 else s.lo
+    hi = lo_e + (hi_bin + 1) * width if s.hi > 0 else s.hi
+    return max(lo, s.lo), min(hi, s.hi)
+
+
+def _quant_error(centers, counts, lo, hi) -> np.ndarray:
+    """Expected squared error of int8-quantizing the histogram with each candidate [lo, hi]."""
+    lo = np.minimum(lo, 0.0)[:, None]
+    hi = np.maximum(hi, 0.0)[:, None]
+    scale = np.maximum((hi - lo) / 255.0, 1e-30)
+    zp = np.clip(np.rint(-128 - lo / scale), -128, 127)
+    q = np.clip(np.rint(centers[None, :] / scale) + zp, -128, 127)
+    err = (q - zp) * scale - centers[None, :]
+    return (err * err * counts[None, :]).sum(axis=1)
+
+
+def _mse_range(s: TensorStats) -> tuple[float, float]:
+    centers, counts = _centers(s), s.hist.astype(np.float64)
+    fracs = np.linspace(0.05, 1.0, 96)
+    lo_c = np.asarray(s.lo * fracs if s.lo < 0 else np.full_like(fracs, s.lo))
+    hi_c = np.asarray(s.hi * fracs if s.hi > 0 else np.full_like(fracs, s.hi))
+    # search a shared fraction first, then refine each side with the other fixed
+    best = int(np.argmin(_quant_error(centers, counts, lo_c, hi_c)))
+    lo, hi = lo_c[best], hi_c[best]
+    if s.lo < 0 and s.hi > 0:
+        hi = hi_c[int(np.argmin(_quant_error(centers, counts, np.full_like(hi_c, lo), hi_c)))]
+        lo = lo_c[int(np.argmin(_quant_error(centers, counts, lo_c, np.full_like(lo_c, hi))))]
+    return float(lo), float(hi)
+
+
+def _entropy_range(s: TensorStats) -> tuple[float, float]:
+    """KL-divergence threshold (TensorRT style) on |x|, applied to the side(s) present."""
+    centers, counts = _centers(s), s.hist.astype(np.float64)
+    amax = max(abs(s.lo), abs(s.hi))
+    nb = 512
+    mag = np.histogram(np.abs(centers), bins=nb, range=(0.0, amax), weights=counts)[0]
+    levels = 128 if s.lo < 0 < s.hi else 256
+    best_t, best_kl = nb, np.inf
+    for t in range(levels, nb + 1, 4):
+        p = mag[:t].copy()
+        p[t - 1] += mag[t:].sum()  # the reference keeps the clipped mass in its last bin
+        if p.sum() == 0:
+            continue
+        # the candidate quantizes the unclipped bins only, then expands over non-empty bins
+        sliced = mag[:t]
+        q = np.zeros(t)
+        for c in np.array_split(np.arange(t), levels):
+            nz = sliced[c] > 0
+            if nz.any():
+                q[c[nz]] = sliced[c].sum() / nz.sum()
+        pn, qn = p / p.sum(), q / max(q.sum(), 1e-30)
+        mask = pn > 0
+        kl = float(np.sum(pn[mask] * np.log(pn[mask] / np.maximum(qn[mask], 1e-30))))
+        if kl < best_kl:
+            best_kl, best_t = kl, t
+    thr = best_t * amax / nb
+    return max(s.lo, -thr), min(s.hi, thr)

@@ -1,0 +1,228 @@
+"""Which nodes int8 can carry, the quantization parameters of every tensor, and the QDQ graph.
+
+Scheme (what ST Edge AI Core asks for the Neural-ART): symmetric int8 weights per output
+channel (levels -127..127, zero point 0), asymmetric int8 activations per tensor, int32
+biases with scale s_x * s_w[c]. Rules that keep the integer program cheap and exact:
+- data movement and max-type ops (Reshape, Transpose, MaxPool, ...) reuse their input's
+  scale and zero point, so they need no requantization;
+- a Relu/Clip right after Conv/Gemm/Add/Sub/Mul gives its range to that op's output, so the
+  lowering folds it into the op's clamp;
+- Softmax and Sigmoid outputs use TFLite's fixed grid (1/256, -128), Tanh (1/128, 0).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+from edgevio.errors import UserError
+from edgevio.onnxutil import attr, attr_str, graph_inputs, node_label
+
+ELEMENTWISE_UNARY = {"Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid", "Sigmoid", "Tanh", "Elu", "Gelu",
+                     "Softplus", "Exp", "Neg", "Abs"}
+SAME_QPARAMS = {"MaxPool", "GlobalMaxPool", "ReduceMax", "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Transpose",
+                "Slice", "Split", "Pad", "Identity"}
+BINARY = {"Add", "Sub", "Mul"}
+FIXED_OUTPUT = {"Softmax": (1.0 / 256.0, -128), "Sigmoid": (1.0 / 256.0, -128), "HardSigmoid": (1.0 / 256.0, -128),
+                "Tanh": (1.0 / 128.0, 0)}
+FUSABLE_PRODUCERS = {"Conv", "Gemm", "MatMul", "Add", "Sub", "Mul"}
+INT32_MAX = 2**31 - 1
+
+
+@dataclass
+class QParams:
+    scale: float
+    zero_point: int
+
+
+def qparams_from_range(lo: float, hi: float) -> QParams:
+    """Asymmetric int8: the interval always contains 0 so that zero is exact (padding, Relu)."""
+    lo, hi = min(float(lo), 0.0), max(float(hi), 0.0)
+    if hi - lo < 1e-12:
+        hi = lo + 1e-6
+    scale = float(np.float32((hi - lo) / 255.0))
+    zp = int(np.clip(np.rint(-128.0 - lo / scale), -128, 127))
+    return QParams(scale, zp)
+
+
+def why_not_quantizable(node: onnx.NodeProto, consts: dict[str, np.ndarray], shapes) -> str | None:
+    """None if int8 can carry this node; else the reason it stays float (for the report)."""
+    op = node.op_type
+    if op == "Conv":
+        if node.input[1] not in consts:
+            return "Conv weights are not constant"
+        return None if consts[node.input[1]].ndim in (3, 4) else "only 1-D and 2-D convolutions are quantized"
+    if op == "Gemm":
+        if node.input[1] not in consts:
+            return "Gemm of two runtime tensors (runs in float on the CPU; see edgevio rewrite)"
+        if attr(node, "transA", 0):
+            return "Gemm with transA=1"
+        return None
+    if op == "MatMul":
+        if node.input[1] in consts and consts[node.input[1]].ndim == 2:
+            return None
+        return "MatMul between two runtime tensors (attention's QK^T or PV: runs in float on the CPU; see edgevio rewrite)"
+    if op in BINARY or op == "Concat":
+        return None
+    if op in ELEMENTWISE_UNARY or op in ("AveragePool", "GlobalAveragePool", "MaxPool", "GlobalMaxPool"):
+        if op in ("AveragePool", "MaxPool") and attr(node, "ceil_mode", 0):
+            return f"{op} with ceil_mode=1"
+        if op == "MaxPool" and len(node.output) > 1 and node.output[1]:
+            return "MaxPool with an indices output"
+        return None
+    if op == "Softmax":
+        rank = len(shapes.get(node.input[0], ()))
+        axis = attr(node, "axis", -1)
+        return None if rank and axis % rank == rank - 1 else "Softmax over an axis other than the last"
+    if op in ("ReduceMean", "ReduceMax"):
+        return None
+    if op in SAME_QPARAMS:
+        if op == "Pad" and attr_str(node, "mode", "constant") != "constant":
+            return "Pad in a non-constant mode"
+        return None
+    return f"{op} has no int8 kernel in edgevio"
+
+
+class QDQBuilder:
+    """Inserts QuantizeLinear/DequantizeLinear pairs and quantized constants into a float model."""
+
+    def __init__(self, model: onnx.ModelProto, consts: dict[str, np.ndarray], per_tensor_weights: bool):
+        self.model = model
+        self.consts = consts
+        self.per_tensor = per_tensor_weights
+        self.new_inits: dict[str, np.ndarray] = {}
+        self.nodes: list[onnx.NodeProto] = []
+
+    # weights and biases ----------------------------------------------------------------------
+    def quantize_weight(self, name: str, axis: int) -> tuple[str, np.ndarray]:
+        w = np.asarray(self.consts[name], dtype=np.float32)
+        if self.per_tensor:
+            amax = np.array([np.abs(w).max()], dtype=np.float64)
+        else:
+            amax = np.abs(np.moveaxis(w, axis, 0).reshape(w.shape[axis], -1)).max(axis=1).astype(np.float64)
+        scale = np.where(amax > 0, amax / 127.0, 1.0).astype(np.float32)
+        shape = [1] * w.ndim
+        if not self.per_tensor:
+            shape[axis] = -1
+        q = np.clip(np.rint(w / scale.reshape(shape)), -127, 127).astype(np.int8)
+        qname = name + "_quantized"
+        out = name + "_dequantized"
+        self.new_inits[qname] = q
+        self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int8), None if self.per_tensor else axis, name + "_DequantizeLinear")
+        return out, scale
+
+    def quantize_bias(self, name: str, s_x: float, s_w: np.ndarray, node) -> str:
+        b = np.asarray(self.consts[name], dtype=np.float64).reshape(-1)
+        scale = (np.float32(s_x) * s_w.astype(np.float32)).astype(np.float32)
+        scale = np.broadcast_to(scale, b.shape).astype(np.float32)
+        q = np.rint(b / scale.astype(np.float64))
+        if np.any(np.abs(q) > INT32_MAX):
+            raise UserError(f"{node_label(node)}: bias does not fit int32 in the accumulator scale s_x*s_w; the input range is too narrow for this bias.")
+        qname, out = name + "_quantized", name + "_dequantized"
+        self.new_inits[qname] = q.astype(np.int32)
+        self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int32), 0 if scale.size > 1 else None, name + "_DequantizeLinear")
+        return out
+
+    def quantize_const_operand(self, name: str) -> str:
+        """A constant operand of Add/Sub/Mul/Concat: per-tensor asymmetric int8."""
+        c = np.asarray(self.consts[name], dtype=np.float32)
+        qp = qparams_from_range(float(c.min()), float(c.max()))
+        q = np.clip(np.rint(c / np.float32(qp.scale)) + qp.zero_point, -128, 127).astype(np.int8)
+        qname, out = name + "_quantized", name + "_dequantized"
+        if qname not in self.new_inits:
+            self.new_inits[qname] = q
+            self._dq(qname, out, np.array(qp.scale, np.float32), np.array(qp.zero_point, np.int8), None, name + "_DequantizeLinear")
+        return out
+
+    def _dq(self, src: str, out: str, scale: np.ndarray, zp: np.ndarray, axis: int | None, name: str) -> None:
+        sname, zname = src + "_scale", src + "_zero_point"
+        self.new_inits[sname] = np.asarray(scale, dtype=np.float32).reshape(-1) if axis is not None else np.asarray(scale, dtype=np.float32).reshape(())
+        self.new_inits[zname] = np.asarray(zp).reshape(-1) if axis is not None else np.asarray(zp).reshape(())
+        kwargs = {"axis": axis} if axis is not None else {}
+        self.nodes.append(helper.make_node("DequantizeLinear", [src, sname, zname], [out], name=name, **kwargs))
+
+    # activations -----------------------------------------------------------------------------
+    def activation_pair(self, tensor: str, qp: QParams, source: str) -> tuple[list[onnx.NodeProto], str, str]:
+        """Q(source) -> tensor_quantized -> DQ -> returns the DQ output name for consumers."""
+        sname, zname = tensor + "_scale", tensor + "_zero_point"
+        self.new_inits[sname] = np.array(qp.scale, dtype=np.float32)
+        self.new_inits[zname] = np.array(qp.zero_point, dtype=np.int8)
+        qname = tensor + "_quantized"
+        dq_out = tensor + "_dequantized"
+        q = helper.make_node("QuantizeLinear", [source, sname, zname], [qname], name=tensor + "_QuantizeLinear")
+        dq = helper.make_node("DequantizeLinear", [qname, sname, zname], [dq_out], name=tensor + "_DequantizeLinear")
+        return [q, dq], qname, dq_out
+
+
+def build_qdq_model(model: onnx.ModelProto, quantizable: dict[str, bool], qparams: dict[str, QParams],
+                    consts: dict[str, np.ndarray], per_tensor_weights: bool) -> onnx.ModelProto:
+    """Return the QDQ model. `quantizable` maps node names to True for nodes carried in int8."""
+    b = QDQBuilder(model, consts, per_tensor_weights)
+    graph_outputs = {o.name for o in model.graph.output}
+    rename: dict[str, str] = {}     # float tensor -> DQ output consumers read
+    out_nodes: list[onnx.NodeProto] = []
+
+    def pair_after(tensor: str) -> list[onnx.NodeProto]:
+        if tensor not in qparams or tensor in rename:
+            return []
+        if tensor in graph_outputs:
+            # keep the output's name on the DQ output; the producer writes tensor_float
+            nodes, _, _ = b.activation_pair(tensor, qparams[tensor], tensor + "_float")
+            nodes[1].output[0] = tensor
+            rename[tensor] = tensor
+            return nodes
+        nodes, _, dq_out = b.activation_pair(tensor, qparams[tensor], tensor)
+        rename[tensor] = dq_out
+        return nodes
+
+    for vi in graph_inputs(model):
+        out_nodes += pair_after(vi.name)
+    for node in model.graph.node:
+        n = onnx.NodeProto()
+        n.CopyFrom(node)
+        for i, name in enumerate(n.input):
+            if name in rename:
+                n.input[i] = rename[name]
+        if quantizable.get(node.name, False):
+            _quantize_constants(b, n, node, qparams, consts)
+        for i, o in enumerate(n.output):
+            if o in graph_outputs and o in qparams:
+                n.output[i] = o + "_float"
+        out_nodes.append(n)
+        for o in node.output:
+            if o:
+                out_nodes += pair_after(o)
+    # constant DQ nodes first: they depend on nothing, and keep the node list topological
+    nodes = b.nodes + out_nodes
+    inits = [i for i in model.graph.initializer if any(i.name in n.input for n in nodes)]
+    inits += [numpy_helper.from_array(np.asarray(v), k) for k, v in sorted(b.new_inits.items())]
+    graph = helper.make_graph(nodes, model.graph.name or "edgevio", list(graph_inputs(model)), list(model.graph.output), inits)
+    opset = [helper.make_opsetid(o.domain, max(o.version, 13) if o.domain in ("", "ai.onnx") else o.version) for o in model.opset_import]
+    out = helper.make_model(graph, opset_imports=opset, producer_name="edgevio")
+    out.ir_version = model.ir_version
+    return out
+
+
+def _quantize_constants(b: QDQBuilder, n: onnx.NodeProto, orig: onnx.NodeProto, qparams, consts) -> None:
+    op = orig.op_type
+    if op in ("Conv", "Gemm", "MatMul"):
+        x = orig.input[0]
+        if x not in qparams:
+            return
+        if op == "Conv":
+            axis = 0
+        elif op == "Gemm":
+            axis = 0 if attr(orig, "transB", 0) else 1
+        else:
+            axis = 1
+        w_out, s_w = b.quantize_weight(orig.input[1], axis)
+        n.input[1] = w_out
+        if len(orig.input) > 2 and orig.input[2] and orig.input[2] in consts:
+            n.input[2] = b.quantize_bias(orig.input[2], qparams[x].scale, s_w, orig)
+    elif op in BINARY or op == "Concat":
+        for i, name in enumerate(orig.input):
+            if name in consts:
+                n.input[i] = b.quantize_const_operand(name)
