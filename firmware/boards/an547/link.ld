@@ -1,6 +1,6 @@
 /* QEMU mps3-an547 memory map (REFERENCE.md sec. 4). Code and vectors in ITCM, weights in
- * QSPI (read-only at run time, like the STM32N6's external flash), data/bss/stack in DTCM,
- * the activation arena and the newlib heap in SRAM2. */
+ * QSPI (read-only at run time, like the STM32N6's external flash), data/bss in DTCM with the
+ * heap above them growing toward the stack, the activation arena in SRAM2. */
 MEMORY
 {
     ITCM  (rx)  : ORIGIN = 0x00000000, LENGTH = 512K
@@ -59,14 +59,14 @@ SECTIONS
         *(.edgevio_arena*)
     } > SRAM2
 
+    /* newlib-rdimon's _sbrk grows the heap from `end` up to the current stack pointer,
+     * so the heap must sit below the stack in the same region. */
     .heap (NOLOAD) :
     {
         . = ALIGN(8);
         end = .;
         __end__ = .;
-        . = . + 0x100000;
-        __HeapLimit = .;
-    } > SRAM2
+    } > DTCM
 
     __stack_top__ = ORIGIN(DTCM) + LENGTH(DTCM);
 }

@@ -1,0 +1,1 @@
+"""C code generation from the integer program: kernels calls, weights, harness, Makefile."""

@@ -1,0 +1,302 @@
+"""Turn each integer step into a kernel call with a const parameter struct (C text).
+
+Everything shape-dependent (broadcast strides, transpose/slice/pad index maps, concat row
+lengths) is computed here in Python, so the C side only loops. The result is a plain data
+description the jinja2 templates lay out; no C is written here beyond initializers.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from edgevio.errors import UserError
+from edgevio.lower.arena import ArenaPlan
+from edgevio.lower.program import Program, Step
+
+MAX_DIMS = 8
+ROUNDING_C = {"double": "EV_ROUND_DOUBLE", "single": "EV_ROUND_SINGLE"}
+SUPPORTED_OPS = ("conv", "fc", "add", "sub", "mul", "requantize", "concat", "lut", "maxpool", "avgpool",
+                 "softmax", "reshape", "transpose", "pad", "slice")
+# kernel source files per op family (firmware/kernels/)
+KERNEL_FILES = {"conv": "ev_conv.c", "fc": "ev_fc.c", "add": "ev_eltwise.c", "sub": "ev_eltwise.c",
+                "mul": "ev_eltwise.c", "requantize": "ev_requantize.c", "concat": "ev_requantize.c",
+                "lut": "ev_lut.c", "maxpool": "ev_pool.c", "avgpool": "ev_pool.c", "softmax": "ev_softmax.c",
+                "reshape": "ev_move.c", "transpose": "ev_move.c", "pad": "ev_move.c", "slice": "ev_move.c"}
+
+
+@dataclass
+class CArray:
+    name: str
+    ctype: str      # int8_t | int32_t
+    values: list[int]
+    key: str        # Program.consts key, for comments and tests
+
+
+@dataclass
+class CStep:
+    index: int
+    name: str
+    op: str
+    source: str
+    decls: list[str]          # static const parameter definitions
+    calls: list[str]          # statements
+    out_ptr: str
+    out_bytes: int
+
+
+@dataclass
+class CModel:
+    steps: list[CStep]
+    arrays: list[CArray]
+    inputs: list[tuple[str, str, int]]   # (tensor name, C identifier, bytes)
+    outputs: list[tuple[str, str, int]]
+    arena_bytes: int
+    kernel_files: list[str]
+    rounding: str
+    io_comments: dict[str, str] = field(default_factory=dict)
+
+
+def c_ident(name: str, taken: set[str], prefix: str) -> str:
+    base = prefix + re.sub(r"[^A-Za-z0-9_]", "_", name)[:48]
+    ident, k = base, 1
+    while ident in taken:
+        k += 1
+        ident = f"{base}_{k}"
+    taken.add(ident)
+    return ident
+
+
+def comment_safe(text: str) -> str:
+    """Printable ASCII without comment terminators, for names copied into C comments."""
+    return re.sub(r"[^ -~]", "?", str(text)).replace("*/", "* /").replace("/*", "/ *")
+
+
+def c_int(v: int) -> str:
+    v = int(v)
+    return "(-2147483647 - 1)" if v == -(2**31) else str(v)
+
+
+def _contig(shape) -> list[int]:
+    strides, acc = [], 1
+    for d in reversed(shape):
+        strides.append(acc)
+        acc *= int(d)
+    return strides[::-1]
+
+
+def _prod(shape) -> int:
+    return int(np.prod(shape, dtype=np.int64)) if len(shape) else 1
+
+
+def _arr(vals, n=MAX_DIMS) -> str:
+    vals = [int(v) for v in vals] + [0] * (n - len(vals))
+    return "{" + ", ".join(c_int(v) for v in vals) + "}"
+
+
+def _check_rank(step: Step, rank: int) -> None:
+    if rank > MAX_DIMS:
+        raise UserError(f"step {step.name!r} has rank {rank} > {MAX_DIMS}, which the C kernels do not support.")
+
+
+def bcast(step: Step, a_shape, b_shape, y_shape) -> str:
+    """ev_bcast initializer; axes where y is 1 are dropped (they do not move the odometer)."""
+    y = [int(d) for d in y_shape]
+    r = len(y)
+
+    def strides_for(s):
+        s = [1] * (r - len(s)) + [int(d) for d in s]
+        if any(sd not in (1, yd) for sd, yd in zip(s, y)):
+            raise UserError(f"step {step.name!r}: shape {tuple(s)} does not broadcast to {tuple(y)}.")
+        return [0 if sd == 1 and yd != 1 else st for sd, yd, st in zip(s, y, _contig(s))]
+
+    sa, sb = strides_for(a_shape), strides_for(b_shape)
+    keep = [i for i in range(r) if y[i] != 1]
+    _check_rank(step, len(keep))
+    shape = [y[i] for i in keep]
+    return (f"{{{len(keep)}, {_prod(y)}, {_arr(shape)}, {_arr([sa[i] for i in keep])}, "
+            f"{_arr([sb[i] for i in keep])}}}")
+
+
+def copy_params(step: Step, shape, src_base, src_strides, dst_base, dst_strides) -> str:
+    keep = [i for i, d in enumerate(shape) if int(d) != 1]
+    _check_rank(step, len(keep))
+    return (f"{{{len(keep)}, {_prod(shape)}, {int(src_base)}, {int(dst_base)}, {_arr([shape[i] for i in keep])}, "
+            f"{_arr([src_strides[i] for i in keep])}, {_arr([dst_strides[i] for i in keep])}}}")
+
+
+def shape4(program: Program, step: Step, key: str, tensor: str) -> tuple[int, int, int, int]:
+    s = step.params.get(key)
+    if s is None:
+        s = program.tensors[tensor].shape
+    s = tuple(int(v) for v in s)
+    if len(s) != 4:
+        raise UserError(f"step {step.name!r} needs a 4-D (1, C, H, W) view of {tensor!r}, got {s}.")
+    return s
+
+
+class Emitter:
+    def __init__(self, program: Program, plan: ArenaPlan):
+        self.p = program
+        self.plan = plan
+        self.rounding = ROUNDING_C[program.rounding]
+        self.taken: set[str] = set()
+        self.arrays: dict[str, CArray] = {}
+        self.io: dict[str, str] = {}
+        for name in program.inputs:
+            self.io[name] = c_ident(name, self.taken, "in_")
+        for name in program.outputs:
+            self.io[name] = c_ident(name, self.taken, "out_")
+
+    def const(self, key: str) -> str:
+        if key not in self.arrays:
+            arr = np.asarray(self.p.consts[key])
+            if arr.dtype == np.int8:
+                ctype = "int8_t"
+            elif arr.dtype == np.int32:
+                ctype = "int32_t"
+            else:
+                raise UserError(f"integer program constant {key!r} has dtype {arr.dtype}; the C back end takes int8 or int32.")
+            self.arrays[key] = CArray(c_ident(key, self.taken, "ev_w_"), ctype, arr.ravel().tolist(), key)
+        return self.arrays[key].name
+
+    def ptr(self, name: str) -> str:
+        if name in self.io:
+            return self.io[name]
+        t = self.p.tensors[name]
+        if t.kind == "const":
+            return self.const(name)
+        if name not in self.plan.offsets:
+            raise UserError(f"tensor {name!r} is read before any step writes it.")
+        return f"(ev_arena + {self.plan.offsets[name]})"
+
+    def step(self, i: int, s: Step) -> CStep:
+        if s.op not in SUPPORTED_OPS:
+            raise UserError(f"step {s.name!r} has op {s.op!r}, which the C back end does not implement.")
+        for name in s.inputs + s.outputs:
+            if self.p.tensors[name].dtype != "int8":
+                raise UserError(f"tensor {name!r} of step {s.name!r} is {self.p.tensors[name].dtype}; the C back end moves int8 activations only.")
+        y = s.outputs[0]
+        yt = self.p.tensors[y]
+        P = f"ev_p{i}"
+        xs = [self.ptr(n) for n in s.inputs]
+        yp = self.ptr(y)
+        decls: list[str] = []
+        calls: list[str] = []
+        p = s.params
+        c = {role: self.const(key) for role, key in s.consts.items()}
+        op = s.op
+        if op == "conv":
+            x4, y4 = shape4(self.p, s, "x_shape4", s.inputs[0]), shape4(self.p, s, "y_shape4", y)
+            w = self.p.consts[s.consts["weight"]]
+            kh, kw = (int(w.shape[2]), int(w.shape[3])) if w.ndim == 4 else (1, int(w.shape[-1]))
+            pads, st, dil = p["pads"], p["strides"], p.get("dilations", [1, 1])
+            decls.append(f"static const ev_conv_params {P} = {{{x4[1]}, {x4[2]}, {x4[3]}, {y4[1]}, {y4[2]}, {y4[3]}, "
+                         f"{kh}, {kw}, {st[0]}, {st[1]}, {pads[0]}, {pads[1]}, {dil[0]}, {dil[1]}, "
+                         f"{p['groups']}, {p['x_zp']}, {p['y_zp']}, {p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            calls.append(f"ev_conv(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
+        elif op == "fc":
+            w = self.p.consts[s.consts["weight"]]
+            n_out, k = w.shape
+            rows = yt.size // n_out
+            decls.append(f"static const ev_fc_params {P} = {{{rows}, {k}, {n_out}, {p['x_zp']}, {p['y_zp']}, "
+                         f"{p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            calls.append(f"ev_fc(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
+        elif op in ("add", "sub"):
+            bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
+            decls.append(f"static const ev_add_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, {p['left_shift']}, "
+                         f"{c_int(p['a_mult'])}, {p['a_shift']}, {c_int(p['b_mult'])}, {p['b_shift']}, {c_int(p['y_mult'])}, "
+                         f"{p['y_shift']}, {p['act_min']}, {p['act_max']}, {1 if op == 'sub' else 0}, {self.rounding}}};")
+            calls.append(f"ev_add(&{P}, {xs[0]}, {xs[1]}, {yp});")
+        elif op == "mul":
+            bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
+            decls.append(f"static const ev_mul_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, "
+                         f"{c_int(p['y_mult'])}, {p['y_shift']}, {p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            calls.append(f"ev_mul(&{P}, {xs[0]}, {xs[1]}, {yp});")
+        elif op == "requantize":
+            decls.append(f"static const ev_requantize_params {P} = {{{yt.size}, {p['x_zp']}, {p['y_zp']}, "
+                         f"{c_int(p['mult'])}, {p['shift']}, {self.rounding}}};")
+            calls.append(f"ev_requantize(&{P}, {xs[0]}, {yp});")
+        elif op == "concat":
+            rank = len(yt.shape)
+            axis = int(p["axis"]) % rank
+            outer = _prod(yt.shape[:axis])
+            rows = []
+            for name, q in zip(s.inputs, p["inputs"]):
+                inner = _prod(self.p.tensors[name].shape[axis:])
+                rows.append(f"{{{inner}, {q.get('zp', 0)}, {c_int(q.get('mult', 0))}, {q.get('shift', 0)}, "
+                            f"{1 if q.get('identity') else 0}}}")
+            decls.append(f"static const ev_concat_input {P}_in[{len(rows)}] = {{{', '.join(rows)}}};")
+            decls.append(f"static const ev_concat_params {P} = {{{len(rows)}, {outer}, {p['y_zp']}, {self.rounding}, {P}_in}};")
+            calls.append(f"{{ const int8_t *const xs[{len(xs)}] = {{{', '.join(xs)}}}; ev_concat(&{P}, xs, {yp}); }}")
+        elif op == "lut":
+            calls.append(f"ev_lut({yt.size}, {c['table']}, {xs[0]}, {yp});")
+        elif op in ("maxpool", "avgpool"):
+            x4, y4 = shape4(self.p, s, "x_shape4", s.inputs[0]), shape4(self.p, s, "y_shape4", y)
+            k, st, pads = p["kernel"], p["strides"], p["pads"]
+            dil = p.get("dilations", [1, 1]) if op == "maxpool" else [1, 1]
+            geom = (f"{{{x4[1]}, {x4[2]}, {x4[3]}, {y4[2]}, {y4[3]}, {k[0]}, {k[1]}, {st[0]}, {st[1]}, "
+                    f"{pads[0]}, {pads[1]}, {dil[0]}, {dil[1]}}}")
+            if op == "maxpool":
+                decls.append(f"static const ev_pool_geom {P} = {geom};")
+                calls.append(f"ev_maxpool(&{P}, {xs[0]}, {yp});")
+            else:
+                decls.append(f"static const ev_avgpool_params {P} = {{{geom}, {1 if p['count_include_pad'] else 0}, "
+                             f"{p['x_zp']}, {p['y_zp']}, {self.rounding}}};")
+                calls.append(f"ev_avgpool(&{P}, {xs[0]}, {c['multiplier']}, {c['shift']}, {yp});")
+        elif op == "softmax":
+            rank = len(yt.shape)
+            axis = int(p["axis"]) % rank
+            decls.append(f"static const ev_softmax_params {P} = {{{_prod(yt.shape[:axis])}, {yt.shape[axis]}, "
+                         f"{_prod(yt.shape[axis + 1:])}, {p['y_zp']}, {c_int(p['y_mult'])}, {p['y_shift']}, {self.rounding}}};")
+            calls.append(f"ev_softmax(&{P}, {c['exp_table']}, {xs[0]}, {yp});")
+        elif op == "reshape":
+            if yp != xs[0]:  # aliased by the planner: same bytes, nothing to move
+                calls.append(f"ev_copy({yt.size}, {xs[0]}, {yp});")
+        elif op == "transpose":
+            xsh = self.p.tensors[s.inputs[0]].shape
+            perm = [int(v) % len(xsh) for v in p["perm"]]
+            xst = _contig(xsh)
+            ysh = [xsh[d] for d in perm]
+            decls.append(f"static const ev_copy_params {P} = "
+                         f"{copy_params(s, ysh, 0, [xst[d] for d in perm], 0, _contig(ysh))};")
+            calls.append(f"ev_copy_nd(&{P}, {xs[0]}, {yp});")
+        elif op == "slice":
+            xsh = self.p.tensors[s.inputs[0]].shape
+            xst = _contig(xsh)
+            starts, ends, steps = p["starts"], p["ends"], p["steps"]
+            ysh = [len(range(int(a), int(b), int(st))) for a, b, st in zip(starts, ends, steps)]
+            if tuple(ysh) != tuple(yt.shape):
+                raise UserError(f"step {s.name!r}: slice gives shape {tuple(ysh)} but {y!r} has {yt.shape}.")
+            base = sum(int(a) * st for a, st in zip(starts, xst))
+            decls.append(f"static const ev_copy_params {P} = "
+                         f"{copy_params(s, ysh, base, [int(k) * st for k, st in zip(steps, xst)], 0, _contig(ysh))};")
+            calls.append(f"ev_copy_nd(&{P}, {xs[0]}, {yp});")
+        elif op == "pad":
+            xsh = self.p.tensors[s.inputs[0]].shape
+            r = len(xsh)
+            pads = [int(v) for v in p["pads"]]
+            if min(pads, default=0) < 0:
+                raise UserError(f"step {s.name!r} has negative pads {pads}, which the C back end does not support.")
+            yst = _contig(yt.shape)
+            base = sum(pads[d] * yst[d] for d in range(r))
+            decls.append(f"static const ev_copy_params {P} = {copy_params(s, xsh, 0, _contig(xsh), base, yst)};")
+            calls.append(f"ev_fill({yt.size}, {int(p.get('value', 0))}, {yp});")
+            calls.append(f"ev_copy_nd(&{P}, {xs[0]}, {yp});")
+        return CStep(i, comment_safe(s.name), op, comment_safe(s.source), decls, calls, yp, yt.nbytes)
+
+
+def emit(program: Program, plan: ArenaPlan) -> CModel:
+    e = Emitter(program, plan)
+    steps = [e.step(i, s) for i, s in enumerate(program.steps)]
+    files = sorted({KERNEL_FILES[s.op] for s in program.steps})
+    ins = [(n, e.io[n], program.tensors[n].nbytes) for n in program.inputs]
+    outs = [(n, e.io[n], program.tensors[n].nbytes) for n in program.outputs]
+    comments = {}
+    for n in list(program.inputs) + list(program.outputs):
+        t = program.tensors[n]
+        comments[n] = comment_safe(f"{n}: int8 {list(t.shape)}, scale {t.scale!r}, zero point {t.zero_point}")
+    arrays = sorted(e.arrays.values(), key=lambda a: a.name)
+    return CModel(steps, arrays, ins, outs, plan.size, files, program.rounding, comments)

@@ -1,0 +1,127 @@
+"""Render a build directory from an integer program: C sources, kernels, boards, vectors.
+
+Everything is computed in memory first (safety bounds, arena plan, C text, reference
+outputs) and only then written through fileio.atomic_dir, so a failure leaves nothing
+half-written and never replaces an earlier good build. Output bytes depend only on the
+program, the target profile and the vector seed (no timestamps, no absolute paths).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import jinja2
+import numpy as np
+
+from edgevio import fileio
+from edgevio.codegen import emit, safety, vectors
+from edgevio.codegen.targets import TargetProfile
+from edgevio.lower import arena
+from edgevio.lower.program import Program
+
+FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
+TEMPLATES = Path(__file__).resolve().parent / "templates"
+BOARD_FILES = ["board.h", "host/board_host.c", "an547/startup.c", "an547/uart.c", "an547/uart.h", "an547/link.ld"]
+KERNEL_HEADERS = ["edgevio_arith.h", "edgevio_kernels.h"]
+DEFAULT_VECTORS = 100
+DEFAULT_SEED = 0
+
+
+@dataclass
+class Build:
+    files: dict[str, bytes]
+    report: dict[str, Any]
+
+
+def _env() -> jinja2.Environment:
+    return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)), undefined=jinja2.StrictUndefined,
+                              keep_trailing_newline=True, trim_blocks=False, autoescape=False)
+
+
+def _array_text(a: emit.CArray) -> str:
+    per = 16 if a.ctype == "int8_t" else 8
+    rows = [", ".join(emit.c_int(v) for v in a.values[i:i + per]) for i in range(0, len(a.values), per)]
+    return ",\n".join("    " + r for r in rows)
+
+
+def random_vectors(program: Program, n: int, seed: int) -> dict[str, np.ndarray]:
+    """Uniform int8 over the full range: exercises saturation and every table entry."""
+    rng = np.random.default_rng(seed)
+    return {name: rng.integers(-128, 128, size=(n,) + tuple(program.tensors[name].shape[1:]), dtype=np.int8)
+            for name in program.inputs}
+
+
+def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray] | None = None,
+           n_vectors: int = DEFAULT_VECTORS, seed: int = DEFAULT_SEED, model_name: str = "",
+           model_sha256: str = "") -> Build:
+    from edgevio.refint.interpreter import run_program
+
+    bounds = safety.check_program(program)
+    plan = arena.plan_arena(program, alignment=target.alignment)
+    cm = emit.emit(program, plan)
+    for a in cm.arrays:
+        a.key_comment = emit.comment_safe(f"{a.key}: {a.ctype} x {len(a.values)}")  # type: ignore[attr-defined]
+        a.text = _array_text(a)  # type: ignore[attr-defined]
+    weight_bytes = sum(len(a.values) * (1 if a.ctype == "int8_t" else 4) for a in cm.arrays)
+    env = _env()
+    ctx = {"m": cm, "target": target.name, "board": target.board, "weight_bytes": weight_bytes,
+           "arm_cflags": target.raw.get("codegen", {}).get("cflags", "-mcpu=cortex-m55 -mthumb -mfloat-abi=hard -O2")}
+    files: dict[str, bytes] = {}
+    for tpl, out in (("model.h.j2", "model.h"), ("model.c.j2", "model.c"), ("weights.h.j2", "weights.h"),
+                     ("weights.c.j2", "weights.c"), ("main.c.j2", "main.c"), ("Makefile.j2", "Makefile")):
+        files[out] = env.get_template(tpl).render(**ctx).encode()
+    for k in KERNEL_HEADERS + cm.kernel_files:
+        files[f"kernels/{k}"] = (FIRMWARE / "kernels" / k).read_bytes()
+    for b in BOARD_FILES:
+        files[f"board/{b}"] = (FIRMWARE / "boards" / b).read_bytes()
+
+    vecs = inputs if inputs is not None else random_vectors(program, n_vectors, seed)
+    expected = run_program(program, vecs)
+    files["vectors.bin"] = vectors.encode(program, vecs)
+    memory = {"weights_bytes": arena.weights_bytes(program), "c_weights_bytes": weight_bytes,
+              "io_bytes": arena.io_bytes(program), **plan.report(program)}
+    report = {
+        "target": target.name, "rounding": program.rounding, "model": model_name, "model_sha256": model_sha256,
+        "steps": len(program.steps), "ops": program.summary()["ops"], "vectors": vectors.count(vecs),
+        "vector_seed": None if inputs is not None else seed, "kernels": cm.kernel_files,
+        "accumulator_bounds": bounds, "memory": {k: v for k, v in memory.items() if k != "placement"},
+    }
+    files["memory.json"] = (json.dumps(memory, indent=2, sort_keys=True) + "\n").encode()
+    files["build.json"] = (json.dumps(report, indent=2, sort_keys=True) + "\n").encode()
+    return Build(files, report | {"_vectors": vecs, "_expected": expected, "_program": program})
+
+
+def write(build: Build, out_dir: str | Path) -> None:
+    program: Program = build.report["_program"]
+    with fileio.atomic_dir(out_dir) as tmp:
+        for rel, data in sorted(build.files.items()):
+            path = tmp / rel
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_bytes(data)
+        (tmp / "program").mkdir()
+        program.save(tmp / "program")
+        fileio.write_npz(tmp / "vectors.npz", build.report["_vectors"])
+        fileio.write_npz(tmp / "expected.npz", build.report["_expected"])
+
+
+def public_report(build: Build) -> dict[str, Any]:
+    return {k: v for k, v in build.report.items() if not k.startswith("_")}
+
+
+def file_sha256(path: str | Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def copy_tree_bytes(src: Path) -> dict[str, bytes]:
+    """Every file under src (relative path -> bytes), for determinism checks."""
+    return {str(p.relative_to(src)): p.read_bytes() for p in sorted(src.rglob("*")) if p.is_file()}
+
+

@@ -1,0 +1,95 @@
+"""Compile-time proof that every int32 accumulator and requantization input fits.
+
+The C kernels accumulate in int32 and requantize int64 values assuming |x| < 2^31; the
+reference interpreter computes in int64/float64. The two agree exactly only where no
+intermediate overflows int32, so each step's worst case is bounded from its constants
+and the int8 input range, and a step that could overflow is refused, naming it.
+Bounds are on |bias| + sum |w| * max|x - zp|, which also covers every partial sum, so
+the kernels' summation order does not matter.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from edgevio.errors import UserError
+from edgevio.lower.program import Program, Step
+
+LIMIT = 2**31 - 1
+
+
+def _xmax(zp: int) -> int:
+    return max(abs(-128 - int(zp)), abs(127 - int(zp)))
+
+
+def _check_multipliers(step: Step, mult, shift) -> None:
+    m = np.asarray(mult, dtype=np.int64).ravel()
+    s = np.asarray(shift, dtype=np.int64).ravel()
+    if m.size and (m.min() < 0 or m.max() > LIMIT):
+        raise UserError(f"step {step.name!r} has a requantization multiplier outside [0, 2^31).")
+    if s.size and (s.min() < -31 or s.max() > 30):
+        raise UserError(f"step {step.name!r} has a requantization shift outside [-31, 30].")
+
+
+def _refuse(step: Step, bound: int, why: str) -> None:
+    where = f" (ONNX {step.source})" if step.source else ""
+    raise UserError(f"step {step.name!r}{where} could overflow int32: {why} reaches {bound} > 2^31-1; "
+                    "split the layer or narrow its input range.")
+
+
+def step_bound(program: Program, step: Step) -> int:
+    """Largest |int32 intermediate| the step can produce; raises UserError past int32."""
+    p, c = step.params, {r: program.consts[k] for r, k in step.consts.items()}
+    op = step.op
+    if op in ("conv", "fc"):
+        w = np.abs(c["weight"].astype(np.int64)).reshape(c["weight"].shape[0], -1).sum(axis=1)
+        b = np.abs(c["bias"].astype(np.int64)) if "bias" in c else np.zeros_like(w)
+        bound = int((b + w * _xmax(p["x_zp"])).max()) if w.size else 0
+        _check_multipliers(step, c["multiplier"], c["shift"])
+        if bound > LIMIT:
+            _refuse(step, bound, "|bias| + sum |w| * max|x - x_zp|")
+        return bound
+    if op in ("add", "sub"):
+        ls = int(p["left_shift"])
+        bound = max(_xmax(p["a_zp"]), _xmax(p["b_zp"])) << ls
+        for m, s in (("a_mult", "a_shift"), ("b_mult", "b_shift"), ("y_mult", "y_shift")):
+            _check_multipliers(step, p[m], p[s])
+        if bound > LIMIT:
+            _refuse(step, bound, "(x - zp) << left_shift")
+        return bound
+    if op == "mul":
+        _check_multipliers(step, p["y_mult"], p["y_shift"])
+        return _xmax(p["a_zp"]) * _xmax(p["b_zp"])
+    if op == "requantize":
+        _check_multipliers(step, p["mult"], p["shift"])
+        return _xmax(p["x_zp"])
+    if op == "concat":
+        for q in p["inputs"]:
+            if not q.get("identity"):
+                _check_multipliers(step, q["mult"], q["shift"])
+        return 255
+    if op == "avgpool":
+        kh, kw = p["kernel"]
+        _check_multipliers(step, c["multiplier"], c["shift"])
+        return _xmax(p["x_zp"]) * kh * kw
+    if op == "softmax":
+        y_shape = program.tensors[step.outputs[0]].shape
+        n = y_shape[p["axis"] % len(y_shape)]
+        e = c["exp_table"].astype(np.int64)
+        if e.min() < 0 or e.max() > 2**16:
+            raise UserError(f"step {step.name!r} has softmax exp table entries outside [0, 2^16].")
+        bound = int(e.max()) * n
+        _check_multipliers(step, p["y_mult"], p["y_shift"])
+        if bound > LIMIT:
+            _refuse(step, bound, "the sum of exp table entries along the axis")
+        if e[0] == 0:
+            raise UserError(f"step {step.name!r} has exp_table[0] = 0, so the softmax sum can be 0.")
+        return bound
+    return 0
+
+
+def check_program(program: Program) -> dict[str, Any]:
+    """Bound every step; returns {step name: bound} for the report."""
+    return {s.name: step_bound(program, s) for s in program.steps}

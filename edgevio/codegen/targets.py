@@ -1,0 +1,41 @@
+"""Target profiles (target_profiles/*.toml): what compile needs to know about a target."""
+
+from __future__ import annotations
+
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from edgevio.errors import UserError
+
+PROFILE_DIR = Path(__file__).resolve().parents[2] / "target_profiles"
+
+
+@dataclass
+class TargetProfile:
+    name: str
+    rounding: str
+    alignment: int
+    board: str              # firmware/boards/<board> the ELF is built for ("" = host only)
+    memory: dict[str, dict[str, Any]] = field(default_factory=dict)
+    raw: dict[str, Any] = field(default_factory=dict)
+
+
+def available() -> list[str]:
+    return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+
+
+def load(name: str) -> TargetProfile:
+    path = PROFILE_DIR / f"{name}.toml"
+    if not path.is_file():
+        raise UserError(f"unknown target {name!r} (known: {', '.join(available())}).")
+    try:
+        d = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise UserError(f"target profile {path} is not valid TOML ({exc}).") from None
+    t = d.get("target", {})
+    c = d.get("codegen", {})
+    return TargetProfile(name=t.get("name", name), rounding=t.get("rounding", "double"),
+                         alignment=int(c.get("arena_alignment", 16)), board=c.get("board", ""),
+                         memory=d.get("memory", {}), raw=d)

@@ -1,0 +1,209 @@
+"""Hand-built integer programs with fixed seeds: every step op, for codegen tests, goldens
+and benchmarks, independent of the ONNX lowering. Parameters follow
+edgevio/lower/program.py exactly; multipliers come from arith.quantize_multiplier."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from edgevio.lower.program import Program, Step, Tensor
+from edgevio.refint.arith import quantize_multiplier, quantize_multipliers
+
+
+class _B:
+    def __init__(self, seed: int, rounding: str):
+        self.rng = np.random.default_rng(seed)
+        self.t: dict[str, Tensor] = {}
+        self.steps: list[Step] = []
+        self.consts: dict[str, np.ndarray] = {}
+        self.rounding = rounding
+
+    def tensor(self, name, shape, kind="activation", scale=None, zp=None):
+        scale = float(self.rng.uniform(0.01, 0.1)) if scale is None else scale
+        zp = int(self.rng.integers(-20, 21)) if zp is None else zp
+        self.t[name] = Tensor(name, tuple(shape), "int8", scale, zp, kind)
+        return self.t[name]
+
+    def const_tensor(self, name, shape):
+        t = self.tensor(name, shape, kind="const")
+        self.consts[name] = self.rng.integers(-128, 128, size=shape, dtype=np.int8)
+        return t
+
+    def add_step(self, op, name, inputs, output, params=None, consts=None):
+        self.steps.append(Step(op, name, list(inputs), [output], params or {}, consts or {}, source=f"/{name}"))
+
+    def conv(self, name, x, y, co, k, stride, pad, groups=1, dil=1, relu=False):
+        xt, yt = self.t[x], self.t[y]
+        ci = xt.shape[1]
+        w = self.rng.integers(-127, 128, size=(co, ci // groups, k, k), dtype=np.int8)
+        bias = self.rng.integers(-5000, 5000, size=co).astype(np.int32)
+        wscale = self.rng.uniform(0.002, 0.02, size=co)
+        m, s = quantize_multipliers(xt.scale * wscale / yt.scale)
+        for role, arr in (("weight", w), ("bias", bias), ("multiplier", m), ("shift", s)):
+            self.consts[f"{name}.{role}"] = arr
+        self.add_step("conv", name, [x], y, {
+            "strides": [stride, stride], "pads": [pad] * 4, "dilations": [dil, dil], "groups": groups,
+            "x_zp": xt.zero_point, "y_zp": yt.zero_point, "act_min": yt.zero_point if relu else -128, "act_max": 127,
+            "x_shape4": list(xt.shape), "y_shape4": list(yt.shape)},
+            {r: f"{name}.{r}" for r in ("weight", "bias", "multiplier", "shift")})
+
+    def fc(self, name, x, y):
+        xt, yt = self.t[x], self.t[y]
+        k, n = xt.shape[-1], yt.shape[-1]
+        w = self.rng.integers(-127, 128, size=(n, k), dtype=np.int8)
+        bias = self.rng.integers(-20000, 20000, size=n).astype(np.int32)
+        m, s = quantize_multipliers(xt.scale * self.rng.uniform(0.001, 0.01, size=n) / yt.scale)
+        for role, arr in (("weight", w), ("bias", bias), ("multiplier", m), ("shift", s)):
+            self.consts[f"{name}.{role}"] = arr
+        self.add_step("fc", name, [x], y, {"x_zp": xt.zero_point, "y_zp": yt.zero_point, "act_min": -128, "act_max": 127},
+                      {r: f"{name}.{r}" for r in ("weight", "bias", "multiplier", "shift")})
+
+    def addsub(self, op, name, a, b, y):
+        at, bt, yt = self.t[a], self.t[b], self.t[y]
+        two = 2 * max(at.scale, bt.scale)
+        am, ash = quantize_multiplier(at.scale / two)
+        bm, bsh = quantize_multiplier(bt.scale / two)
+        ym, ysh = quantize_multiplier(two / ((1 << 20) * yt.scale))
+        self.add_step(op, name, [a, b], y, {"a_zp": at.zero_point, "b_zp": bt.zero_point, "y_zp": yt.zero_point,
+                                            "left_shift": 20, "a_mult": am, "a_shift": ash, "b_mult": bm, "b_shift": bsh,
+                                            "y_mult": ym, "y_shift": ysh, "act_min": -128, "act_max": 127})
+
+    def mul(self, name, a, b, y):
+        at, bt, yt = self.t[a], self.t[b], self.t[y]
+        ym, ysh = quantize_multiplier(at.scale * bt.scale / yt.scale)
+        self.add_step("mul", name, [a, b], y, {"a_zp": at.zero_point, "b_zp": bt.zero_point, "y_zp": yt.zero_point,
+                                               "y_mult": ym, "y_shift": ysh, "act_min": -100, "act_max": 120})
+
+    def requantize(self, name, x, y):
+        xt, yt = self.t[x], self.t[y]
+        m, s = quantize_multiplier(xt.scale / yt.scale)
+        self.add_step("requantize", name, [x], y, {"x_zp": xt.zero_point, "y_zp": yt.zero_point, "mult": m, "shift": s})
+
+    def lut(self, name, x, y):
+        xt, yt = self.t[x], self.t[y]
+        q = np.arange(-128, 128)
+        real = 1.0 / (1.0 + np.exp(-(q - xt.zero_point) * xt.scale))
+        table = np.clip(np.round(real / yt.scale) + yt.zero_point, -128, 127).astype(np.int8)
+        self.consts[f"{name}.table"] = table
+        self.add_step("lut", name, [x], y, consts={"table": f"{name}.table"})
+
+    def pool(self, op, name, x, y, k, stride, pads, include_pad=False):
+        xt, yt = self.t[x], self.t[y]
+        p = {"kernel": [k, k], "strides": [stride, stride], "pads": pads, "x_shape4": list(xt.shape),
+             "y_shape4": list(yt.shape)}
+        consts = {}
+        if op == "maxpool":
+            p["dilations"] = [1, 1]
+        else:
+            p.update({"count_include_pad": include_pad, "x_zp": xt.zero_point, "y_zp": yt.zero_point})
+            pairs = [(0, 0)] + [quantize_multiplier(xt.scale / (yt.scale * n)) for n in range(1, k * k + 1)]
+            self.consts[f"{name}.multiplier"] = np.array([a for a, _ in pairs], dtype=np.int32)
+            self.consts[f"{name}.shift"] = np.array([b for _, b in pairs], dtype=np.int32)
+            consts = {"multiplier": f"{name}.multiplier", "shift": f"{name}.shift"}
+        self.add_step(op, name, [x], y, p, consts)
+
+    def softmax(self, name, x, y):
+        xt, yt = self.t[x], self.t[y]
+        table = np.array([round(math.exp(-d * xt.scale) * 2**16) for d in range(256)], dtype=np.int32)
+        self.consts[f"{name}.exp_table"] = table
+        m, s = quantize_multiplier(2.0**-15 / yt.scale)
+        self.add_step("softmax", name, [x], y, {"axis": -1, "x_zp": xt.zero_point, "y_zp": yt.zero_point,
+                                                "y_mult": m, "y_shift": s}, {"exp_table": f"{name}.exp_table"})
+
+    def program(self, inputs, outputs) -> Program:
+        for n in inputs:
+            self.t[n].kind = "input"
+        for n in outputs:
+            self.t[n].kind = "output"
+        return Program(self.t, self.steps, list(inputs), list(outputs), self.consts, self.rounding,
+                       {f"{n}_f": n for n in inputs}, {f"{n}_f": n for n in outputs}, {"testmodel": True})
+
+
+def allops(seed: int = 0, rounding: str = "double") -> Program:
+    """Every step op once or more, two outputs, broadcast consts, in-place candidates."""
+    b = _B(seed, rounding)
+    b.tensor("x", (1, 4, 8, 8))
+    b.tensor("c1", (1, 8, 8, 8))
+    b.conv("conv1", "x", "c1", 8, 3, 1, 1, relu=True)
+    b.tensor("c2", (1, 8, 4, 4))
+    b.conv("dw2", "c1", "c2", 8, 3, 2, 1, groups=8)
+    b.tensor("l1", (1, 8, 4, 4))
+    b.lut("sig", "c2", "l1")
+    b.tensor("mp", (1, 8, 4, 4))
+    b.pool("maxpool", "pool_max", "l1", "mp", 2, 1, [0, 0, 1, 1])
+    b.tensor("a1", (1, 8, 4, 4))
+    b.addsub("add", "res_add", "l1", "mp", "a1")
+    b.const_tensor("k8", (1, 8, 1, 1))
+    b.tensor("m1", (1, 8, 4, 4))
+    b.mul("scale_mul", "a1", "k8", "m1")
+    b.tensor("ap", (1, 8, 4, 4))
+    b.pool("avgpool", "pool_avg", "c2", "ap", 3, 1, [1, 1, 1, 1])
+    b.tensor("cc", (1, 16, 4, 4))
+    b.t["cc"].scale, b.t["cc"].zero_point = b.t["m1"].scale, b.t["m1"].zero_point
+    m, s = quantize_multiplier(b.t["ap"].scale / b.t["cc"].scale)
+    b.add_step("concat", "cat", ["m1", "ap"], "cc", {"axis": 1, "y_zp": b.t["cc"].zero_point, "inputs": [
+        {"identity": True, "zp": b.t["m1"].zero_point, "mult": 0, "shift": 0},
+        {"identity": False, "zp": b.t["ap"].zero_point, "mult": m, "shift": s}]})
+    b.tensor("tr", (1, 4, 4, 16), scale=b.t["cc"].scale, zp=b.t["cc"].zero_point)
+    b.add_step("transpose", "nhwc", ["cc"], "tr", {"perm": [0, 2, 3, 1]})
+    b.tensor("pd", (1, 5, 5, 16), scale=b.t["cc"].scale, zp=b.t["cc"].zero_point)
+    b.add_step("pad", "pad", ["tr"], "pd", {"pads": [0, 0, 1, 0, 0, 1, 0, 0], "value": b.t["cc"].zero_point})
+    b.tensor("sl", (1, 3, 5, 5), scale=b.t["cc"].scale, zp=b.t["cc"].zero_point)
+    b.add_step("slice", "slice", ["pd"], "sl", {"starts": [0, 0, 0, 1], "ends": [1, 5, 5, 16], "steps": [1, 2, 1, 3]})
+    b.tensor("fl", (1, 75), scale=b.t["cc"].scale, zp=b.t["cc"].zero_point)
+    b.add_step("reshape", "flatten", ["sl"], "fl")
+    b.tensor("f1", (1, 10))
+    b.fc("fc", "fl", "f1")
+    b.const_tensor("k10", (10,))
+    b.tensor("s1", (1, 10))
+    b.addsub("sub", "bias_sub", "f1", "k10", "s1")
+    b.tensor("r1", (1, 10))
+    b.requantize("requant", "s1", "r1")
+    b.tensor("probs", (1, 10), scale=1 / 256, zp=-128)
+    b.softmax("softmax", "r1", "probs")
+    b.tensor("aux", (1, 8, 4, 4))
+    b.requantize("aux_requant", "mp", "aux")
+    return b.program(["x"], ["probs", "aux"])
+
+
+def mlp(seed: int = 1, rounding: str = "double", widths=(32, 64, 64, 7)) -> Program:
+    """An MLP head like seed 000's: fc layers with a LUT activation between them."""
+    b = _B(seed, rounding)
+    b.tensor("x", (1, widths[0]))
+    prev = "x"
+    for i, w in enumerate(widths[1:]):
+        y = f"h{i}"
+        b.tensor(y, (1, w))
+        b.fc(f"fc{i}", prev, y)
+        prev = y
+        if i < len(widths) - 2:
+            b.tensor(f"a{i}", (1, w))
+            b.lut(f"act{i}", y, f"a{i}")
+            prev = f"a{i}"
+    return b.program(["x"], [prev])
+
+
+def convnet(seed: int = 2, rounding: str = "double") -> Program:
+    """A small conv stack with a residual add and a global average pool."""
+    b = _B(seed, rounding)
+    b.tensor("img", (1, 3, 16, 16))
+    b.tensor("c1", (1, 8, 8, 8))
+    b.conv("stem", "img", "c1", 8, 3, 2, 1, relu=True)
+    b.tensor("c2", (1, 8, 8, 8))
+    b.conv("dw", "c1", "c2", 8, 3, 1, 1, groups=8, relu=True)
+    b.tensor("c3", (1, 8, 8, 8))
+    b.conv("pw", "c2", "c3", 8, 1, 1, 0)
+    b.tensor("r", (1, 8, 8, 8))
+    b.addsub("add", "residual", "c1", "c3", "r")
+    b.tensor("g", (1, 8, 1, 1))
+    b.pool("avgpool", "gap", "r", "g", 8, 1, [0, 0, 0, 0])
+    b.tensor("gf", (1, 8), scale=b.t["g"].scale, zp=b.t["g"].zero_point)
+    b.add_step("reshape", "flatten", ["g"], "gf")
+    b.tensor("out", (1, 4))
+    b.fc("head", "gf", "out")
+    return b.program(["img"], ["out"])
+
+
+MODELS = {"allops": allops, "mlp": mlp, "convnet": convnet}

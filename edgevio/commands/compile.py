@@ -1,0 +1,101 @@
+"""`edgevio compile MODEL --target T -o BUILD/`: integer program -> C sources, harness, vectors."""
+
+from __future__ import annotations
+
+import os
+import time
+from pathlib import Path
+
+import click
+
+from edgevio.codegen import generate, targets
+from edgevio.commands._common import emit_json, json_option
+from edgevio.errors import UserError
+from edgevio.lower.program import Program
+
+QDQ_OPS = {"QuantizeLinear", "DequantizeLinear"}
+
+
+def load_program(model: str | Path, rounding: str) -> Program:
+    """A QDQ ONNX file (lowered here) or a saved integer program directory."""
+    path = Path(model)
+    if path.is_dir():
+        return Program.load(path)
+    if not path.is_file():
+        raise UserError(f"model {path} does not exist.")
+    if path.suffix.lower() != ".onnx":
+        raise UserError(f"model {path} is neither a .onnx file nor an integer program directory.")
+    import onnx
+
+    try:
+        proto = onnx.load(str(path))
+    except Exception as exc:  # onnx raises DecodeError and others for corrupt files
+        raise UserError(f"model {path} is not a readable ONNX file ({exc.__class__.__name__}).") from None
+    if not any(n.op_type in QDQ_OPS for n in proto.graph.node):
+        raise UserError(f"model {path} is a float model (no QuantizeLinear/DequantizeLinear nodes); "
+                        "quantize it first with `edgevio quantize`.")
+    try:
+        from edgevio.lower.from_qdq import lower_qdq
+    except ImportError:
+        raise UserError("the QDQ lowering (edgevio.lower.from_qdq) is not available in this installation.") from None
+    return lower_qdq(proto, rounding=rounding)
+
+
+def check_output_dir(out: Path) -> None:
+    parent = out.parent if str(out.parent) else Path(".")
+    if not parent.is_dir():
+        raise UserError(f"cannot write build directory {out}: directory {parent} does not exist.")
+    if not os.access(parent, os.W_OK):
+        raise UserError(f"cannot write build directory {out}: directory {parent} is not writable.")
+    if out.exists() and not out.is_dir():
+        raise UserError(f"cannot write build directory {out}: a file of that name exists.")
+
+
+def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: int = generate.DEFAULT_VECTORS,
+                  seed: int = generate.DEFAULT_SEED, inputs: str | Path | None = None,
+                  rounding: str | None = None) -> dict:
+    """Library form of the command; returns the build report."""
+    out = Path(out)
+    profile = targets.load(target)
+    check_output_dir(out)
+    t0 = time.perf_counter()
+    program = load_program(model, rounding or profile.rounding)
+    if rounding and program.rounding != rounding:
+        raise UserError(f"integer program {model} uses {program.rounding!r} rounding, not {rounding!r}; re-lower it.")
+    vecs = None
+    if inputs is not None:
+        from edgevio.verify import load_inputs
+        vecs = load_inputs(program, inputs)
+    sha = generate.file_sha256(model) if Path(model).is_file() else ""
+    build = generate.render(program, profile, vecs, n_vectors, seed, Path(model).name, sha)
+    generate.write(build, out)
+    report = generate.public_report(build)
+    report["compile_seconds"] = round(time.perf_counter() - t0, 3)
+    report["out"] = str(out)
+    return report
+
+
+@click.command("compile")
+@click.argument("model", type=click.Path())
+@click.option("--target", "target", default="host", show_default=True,
+              help=f"Target profile ({', '.join(targets.available())}).")
+@click.option("-o", "--out", "out", required=True, type=click.Path(), help="Build directory to write.")
+@click.option("--vectors", "n_vectors", default=generate.DEFAULT_VECTORS, show_default=True, type=click.IntRange(1),
+              help="Number of random int8 test vectors (ignored with --inputs).")
+@click.option("--seed", default=generate.DEFAULT_SEED, show_default=True, type=int, help="Test vector seed.")
+@click.option("--inputs", type=click.Path(dir_okay=False), default=None,
+              help="Use these inputs (.npz, calibration format) as the build's test vectors.")
+@click.option("--rounding", type=click.Choice(["double", "single"]), default=None,
+              help="Requantization rounding (default: the target profile's).")
+@json_option
+def command(model, target, out, n_vectors, seed, inputs, rounding, json_path):
+    """Lower MODEL.q.onnx (or an integer program directory) and generate firmware sources into OUT."""
+    report = compile_model(model, target, out, n_vectors, seed, inputs, rounding)
+    mem = report["memory"]
+    click.echo(f"compiled {report['model']} for {report['target']} ({report['rounding']} rounding): "
+               f"{report['steps']} steps, kernels {', '.join(report['kernels'])}")
+    click.echo(f"weights {mem['weights_bytes']} B, arena {mem['arena_bytes']} B "
+               f"(liveness lower bound {mem['liveness_lower_bound']} B, x{mem['arena_over_bound']}), "
+               f"{report['vectors']} test vectors -> {out} in {report['compile_seconds']} s")
+    click.echo(f"next: make -C {out} firmware && edgevio verify {out}")
+    emit_json(json_path, report)

@@ -1,0 +1,51 @@
+"""`edgevio verify BUILD/`: run the firmware on test vectors, compare every byte with the reference."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+from edgevio.errors import CheckFailed
+from edgevio.verify import SIMS, verify_build
+
+
+def _mismatch_sentence(w: dict) -> str:
+    head = f"step {w['step']} {w['op']} {w['name']!r}" + (f" (ONNX {w['source']})" if w.get("source") else "")
+    if "flat_index" not in w:
+        return f"first differing step: {head}, tensor {w['tensor']!r} (firmware output missing or of wrong size)"
+    return (f"first differing step: {head}, tensor {w['tensor']!r} at index {tuple(w['index'])} of vector "
+            f"{w['vector']}: firmware {w['firmware']}, reference {w['reference']} "
+            f"({w['differing']} of {w['bytes']} bytes differ)")
+
+
+@click.command("verify")
+@click.argument("build_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--inputs", type=click.Path(dir_okay=False), default=None,
+              help="Test inputs (.npz, calibration format) instead of the build's own vectors.")
+@click.option("--sim", type=click.Choice(SIMS), default="host", show_default=True,
+              help="host: gcc binary; qemu: Cortex-M55 ELF in QEMU mps3-an547.")
+@click.option("--sanitize", is_flag=True, help="Host only: run the ASan/UBSan build.")
+@click.option("--placement/--no-placement", default=False, help="Print the placement of every tensor.")
+@json_option
+def command(build_dir, inputs, sim, sanitize, placement, json_path):
+    """Run BUILD_DIR's firmware and compare every output byte with the reference interpreter."""
+    r = verify_build(build_dir, inputs, sim, sanitize)
+    mem = r["memory"]
+    click.echo(f"verify {build_dir} --sim {sim}: {r['vectors']} vectors, {r['bytes_compared']} bytes compared, "
+               f"{r['bytes_differing']} bytes differing")
+    t = r["timing"]
+    if "instructions_per_inference" in t:
+        click.echo(f"~{t['instructions_per_inference']:.0f} instructions per inference (QEMU icount)")
+    elif "seconds_per_inference" in t:
+        click.echo(f"{t['seconds_per_inference'] * 1e6:.1f} us per inference on the host")
+    click.echo(f"memory: weights {mem['weights_bytes']} B, arena {mem['arena_bytes']} B, liveness lower bound "
+               f"{mem['liveness_lower_bound']} B (x{mem['arena_over_bound']}), I/O {sum(mem['io_bytes'].values())} B")
+    if placement:
+        for p in mem["placement"]:
+            reuse = f" reuses {p['reuses']}" if p["reuses"] else ""
+            click.echo(f"  {p['offset']:>8} +{p['bytes']:<7} steps {p['first_step']}..{p['last_step']}  {p['tensor']}{reuse}")
+    emit_json(json_path, r)
+    if not r["ok"]:
+        where = r["first_mismatch"]
+        raise CheckFailed(f"{r['bytes_differing']} of {r['bytes_compared']} output bytes differ"
+                          + (f"; {_mismatch_sentence(where)}." if where else "."))

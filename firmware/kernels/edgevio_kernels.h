@@ -1,0 +1,115 @@
+/* edgevio portable C99 kernels: one plain function per integer step op family, mirroring
+ * edgevio/refint/kernels.py (semantics: edgevio/lower/program.py). Tensors are one sample,
+ * contiguous, row-major in ONNX layout (NCHW). Parameters are precomputed by the code
+ * generator into const structs, so kernels do no shape inference and no allocation.
+ * Outputs may alias an input only where the generator's arena planner says so (elementwise
+ * ops reading and writing the same index), hence no `restrict`.
+ */
+#ifndef EDGEVIO_KERNELS_H
+#define EDGEVIO_KERNELS_H
+
+#include <stdint.h>
+
+#include "edgevio_arith.h"
+
+#define EV_MAX_DIMS 8
+
+/* Constant data in a named section so a linker script can put it in flash (QSPI on an547). */
+#if defined(__GNUC__)
+#define EV_WEIGHTS __attribute__((section(".edgevio_weights"), aligned(16)))
+#define EV_ARENA __attribute__((section(".edgevio_arena"), aligned(16)))
+#else
+#define EV_WEIGHTS
+#define EV_ARENA
+#endif
+
+typedef struct {
+    int32_t c_in, h_in, w_in, c_out, h_out, w_out;
+    int32_t kh, kw, stride_h, stride_w, pad_t, pad_l, dil_h, dil_w, groups;
+    int32_t x_zp, y_zp, act_min, act_max, rounding;
+} ev_conv_params;
+
+/* bias may be NULL (zero). Weight layout (Co, C/groups, kh, kw). */
+void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+             const int32_t *mult, const int32_t *shift, int8_t *y);
+
+typedef struct {
+    int32_t rows, k, n, x_zp, y_zp, act_min, act_max, rounding;
+} ev_fc_params;
+
+void ev_fc(const ev_fc_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+           const int32_t *mult, const int32_t *shift, int8_t *y);
+
+/* Broadcasting: iterate y's shape; a/b strides are element strides, 0 on broadcast axes. */
+typedef struct {
+    int32_t rank, count;
+    int32_t shape[EV_MAX_DIMS], a_strides[EV_MAX_DIMS], b_strides[EV_MAX_DIMS];
+} ev_bcast;
+
+typedef struct {
+    ev_bcast bc;
+    int32_t a_zp, b_zp, y_zp, left_shift, a_mult, a_shift, b_mult, b_shift, y_mult, y_shift;
+    int32_t act_min, act_max, subtract, rounding;
+} ev_add_params;
+
+void ev_add(const ev_add_params *p, const int8_t *a, const int8_t *b, int8_t *y);
+
+typedef struct {
+    ev_bcast bc;
+    int32_t a_zp, b_zp, y_zp, y_mult, y_shift, act_min, act_max, rounding;
+} ev_mul_params;
+
+void ev_mul(const ev_mul_params *p, const int8_t *a, const int8_t *b, int8_t *y);
+
+typedef struct {
+    int32_t count, x_zp, y_zp, mult, shift, rounding;
+} ev_requantize_params;
+
+void ev_requantize(const ev_requantize_params *p, const int8_t *x, int8_t *y);
+
+typedef struct {
+    int32_t inner, zp, mult, shift, identity;
+} ev_concat_input;
+
+typedef struct {
+    int32_t n_inputs, outer, y_zp, rounding;
+    const ev_concat_input *in;
+} ev_concat_params;
+
+void ev_concat(const ev_concat_params *p, const int8_t *const *xs, int8_t *y);
+
+void ev_lut(int32_t count, const int8_t *table, const int8_t *x, int8_t *y);
+
+typedef struct {
+    int32_t c, h_in, w_in, h_out, w_out, kh, kw, stride_h, stride_w, pad_t, pad_l, dil_h, dil_w;
+} ev_pool_geom;
+
+void ev_maxpool(const ev_pool_geom *g, const int8_t *x, int8_t *y);
+
+typedef struct {
+    ev_pool_geom g;
+    int32_t count_include_pad, x_zp, y_zp, rounding;
+} ev_avgpool_params;
+
+/* mult/shift indexed by the number of taps counted (kh*kw + 1 entries). */
+void ev_avgpool(const ev_avgpool_params *p, const int8_t *x, const int32_t *mult, const int32_t *shift, int8_t *y);
+
+typedef struct {
+    int32_t outer, axis_len, inner, y_zp, y_mult, y_shift, rounding;
+} ev_softmax_params;
+
+void ev_softmax(const ev_softmax_params *p, const int32_t *exp_table, const int8_t *x, int8_t *y);
+
+/* Data movement: iterate `shape`; element (i0..in) moves from src_base + sum i*src_strides
+ * to dst_base + sum i*dst_strides. Transpose and slice gather into a contiguous y; pad
+ * fills y with its value and scatters x into the interior. */
+typedef struct {
+    int32_t rank, count, src_base, dst_base;
+    int32_t shape[EV_MAX_DIMS], src_strides[EV_MAX_DIMS], dst_strides[EV_MAX_DIMS];
+} ev_copy_params;
+
+void ev_copy_nd(const ev_copy_params *p, const int8_t *x, int8_t *y);
+void ev_fill(int32_t count, int8_t value, int8_t *y);
+void ev_copy(int32_t count, const int8_t *x, int8_t *y);
+
+#endif /* EDGEVIO_KERNELS_H */
