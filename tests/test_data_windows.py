@@ -7,8 +7,9 @@ import pytest
 
 from edgevio import fileio
 from edgevio.data import geometry, synthetic
-from edgevio.data.windows import (SEED000_CHANNELS, StandardScaler, export_calibration,
-                                  horizon_dataset, imu_odometry_dataset, seed000_dataset)
+from edgevio.data.windows import (SEED000_CHANNELS, StandardScaler, events_to_slots, export_calibration,
+                                  horizon_dataset, imu_odometry_dataset, seed000_dataset,
+                                  tumvie_seed000_windows)
 from edgevio.errors import UserError
 
 
@@ -99,9 +100,11 @@ def test_horizon_dataset():
     assert abs(sky[0, 0] - 0.5) < 0.05 and abs(sky[0, 1] - 0.5) < 0.05
     assert sky[1, 0] < sky[0, 0] - 0.1 < sky[3, 0] - 0.2
     assert abs(sky[1, 1] - sky[0, 1]) < 0.05     # pitch barely changes the 90-deg view's sky area
-    assert abs(sky[2, 1] - 0.5) > 0.1            # roll shifts the side view's horizon...
+    # Positive roll (right side down) tips the left-looking camera up: more sky...
+    assert sky[2, 1] > 0.6
     left, right = im[2, 0, :, :8], im[2, 0, :, -8:]
-    assert abs((left > 0.55).mean() - (right > 0.55).mean()) > 0.1  # ...and tilts the forward one
+    # ...and raises the horizon on the right of the forward view.
+    assert (left > 0.55).mean() - (right > 0.55).mean() > 0.1
 
 
 def test_scaler_roundtrip_and_save(tmp_path):
@@ -135,3 +138,57 @@ def test_export_calibration(tmp_path):
     assert all(any(np.array_equal(g, r) for r in x) for g in got["input"])
     with pytest.raises(UserError):
         export_calibration(tmp_path / "c.npz", "input", np.array([np.nan]))
+
+
+def test_events_to_slots_uniform_pick_inside_slot():
+    rng = np.random.default_rng(0)
+    t_us = np.sort(rng.integers(0, 100_000, 3000))
+    x, y = rng.integers(0, 640, 3000), rng.integers(0, 480, 3000)
+    p = rng.integers(0, 2, 3000)  # TUM-VIE 0/1 polarity
+    ends = np.arange(1, 21) * 0.005
+    ends[5] = 0.5   # a slot far past the stream: empty
+    slots, valid = events_to_slots(t_us, x, y, p, ends, np.random.default_rng(1))
+    assert not valid[5] and np.all(slots[5] == 0)
+    for k in np.nonzero(valid)[0]:
+        start = round(ends[k] * 1e6) - 5000
+        cand = np.nonzero((t_us > start) & (t_us <= round(ends[k] * 1e6)))[0]
+        hit = [i for i in cand if x[i] == slots[k, 0] and y[i] == slots[k, 1] and t_us[i] - start == slots[k, 2]]
+        assert hit and slots[k, 3] == (1 if p[hit[0]] else -1)
+    # Uniform over the slot's events: the mean pick position is near the middle.
+    many = [events_to_slots(t_us, x, y, p, [0.05], np.random.default_rng(s))[0][0, 2] for s in range(400)]
+    assert 2000 < np.mean(many) < 3000
+
+
+def test_tumvie_windows_from_written_files(tmp_path):
+    h5py = pytest.importorskip("h5py", reason="h5py is a runtime dependency; pip install h5py")  # noqa: F841
+    from edgevio.data import loaders
+
+    seq = synthetic.generate_sequence("spiral", seed=2, duration_s=3.0)
+    tr, imu = seq.motion.trajectory, seq.imu
+    _, ev = synthetic.simulate_events(seq.model, tr.timestamps, seq.camera, seq.texture,
+                                      np.random.default_rng(0), full_stream=True)
+    loaders.write_tumvie_events(tmp_path / "s-events_left.h5", loaders.Events(ev.x, ev.y, ev.t_us, ev.p))
+    loaders.write_tumvie_imu(tmp_path / "imu_data.txt", loaders.ImuTable(imu.timestamps, imu.gyro, imu.accel))
+    # 120 Hz mocap at the start and the end only, as TUM-VIE records it.
+    t_mc = np.arange(0, 3.0, 1 / 120)
+    t_mc = t_mc[(t_mc < 1.0) | (t_mc > 2.0)]
+    loaders.write_tumvie_mocap(tmp_path / "mocap_data.txt", tr.interpolate(t_mc))
+    w = tumvie_seed000_windows(tmp_path / "s-events_left.h5", tmp_path / "imu_data.txt",
+                               tmp_path / "mocap_data.txt", T=50, stride=10)
+    ts = w["timestamps"]
+    assert len(ts) > 20 and not np.any((ts > 1.0) & (ts < 2.0 + 0.05))
+    # Targets agree with the true trajectory (mocap interpolation error only).
+    gt = tr.interpolate(ts)
+    np.testing.assert_allclose(w["targets"][:, :3], gt.positions, atol=2e-3)
+    np.testing.assert_allclose(w["inputs"][:, -1, 4:7], imu.gyro[np.searchsorted(tr.timestamps, ts - 1e-9)], atol=1e-5)
+    assert (w["inputs"][..., 3] != 0).mean() > 0.9
+
+
+def test_dead_reckoning_baseline_on_dataset(ds):
+    from edgevio.metrics.dead_reckoning import seed000_baseline
+    from edgevio.metrics.evaluate import evaluate_trajectories
+
+    gt, est = seed000_baseline(ds, 1)
+    np.testing.assert_array_equal(gt.positions.astype(np.float32), ds["targets"][ds["sequence_ids"] == 1][:, :3])
+    rep = evaluate_trajectories(gt, est, align="none")
+    assert 0.02 < rep["ate_rmse_m"] < 0.5   # 4 s of noisy, biased IMU: drifts, but not wildly

@@ -167,3 +167,9 @@ def se3_inverse(T: np.ndarray) -> np.ndarray:
 def rotmat_angle(R: np.ndarray) -> np.ndarray:
     """Rotation angle (rad) of rotation matrices, robust near 0 and pi."""
     return quat_angle(rotmat_to_quat(R))
+
+
+def quat_slerp(q0: np.ndarray, q1: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Spherical interpolation q0 -> q1 at fractions u (shortest arc), xyzw."""
+    d = so3_log(quat_mul(quat_conj(q0), q1))
+    return quat_mul(q0, so3_exp(np.asarray(u, dtype=np.float64)[..., None] * d))

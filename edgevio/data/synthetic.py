@@ -12,8 +12,7 @@ seed gives identical arrays. Conventions (fixed, relied on by windows.py and the
   camera x = body x, camera y = -body y). Events fire when a pixel's log brightness moves
   by `threshold` from its last event level (ESIM-style linear interpolation of timestamps).
 - Euler angles (roll, pitch, yaw) are ZYX: R = Rz(yaw) Ry(pitch) Rx(roll); with FLU axes a
-  positive pitch puts the nose down and a positive roll lowers the right side... of the
-  y-left axis (right-hand rule about x forward).
+  positive pitch puts the nose down and a positive roll puts the right side down.
 
 Derivatives come from central differences of the analytic trajectory functions
 (step 1e-4 s), which is accurate to ~1e-7 and keeps each shape a one-line formula.

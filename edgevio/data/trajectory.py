@@ -48,6 +48,18 @@ class Trajectory:
         steps = np.linalg.norm(np.diff(self.positions, axis=0), axis=1)
         return np.concatenate([[0.0], np.cumsum(steps)])
 
+    def interpolate(self, t: np.ndarray) -> "Trajectory":
+        """Poses at times t (inside [t0, t_end]): linear in position, slerp in rotation."""
+        t = np.asarray(t, dtype=np.float64)
+        if len(self) < 2 or np.any(t < self.timestamps[0]) or np.any(t > self.timestamps[-1]):
+            raise ValueError("interpolation times must lie within the trajectory's time span")
+        i = np.clip(np.searchsorted(self.timestamps, t, side="right") - 1, 0, len(self) - 2)
+        t0, t1 = self.timestamps[i], self.timestamps[i + 1]
+        u = (t - t0) / (t1 - t0)
+        p = self.positions[i] + u[:, None] * (self.positions[i + 1] - self.positions[i])
+        q = geometry.quat_slerp(self.quats_xyzw[i], self.quats_xyzw[i + 1], u)
+        return Trajectory(t, p, q)
+
     @staticmethod
     def from_matrices(timestamps: np.ndarray, T: np.ndarray) -> "Trajectory":
         T = np.asarray(T, dtype=np.float64)

@@ -47,9 +47,60 @@ SEED000_CHANNELS = ["ev_x", "ev_y", "ev_t", "ev_p", "gx", "gy", "gz", "ax", "ay"
                     "px", "py", "pz", "qx", "qy", "qz", "qw"]
 
 
-def _window_starts(n: int, T: int, stride: int, first_end: int) -> np.ndarray:
-    ends = np.arange(max(first_end, T - 1), n, stride)
-    return ends - (T - 1)
+def events_to_slots(t_us: np.ndarray, x: np.ndarray, y: np.ndarray, p: np.ndarray,
+                    slot_end_s: np.ndarray, rng: np.random.Generator,
+                    slot_s: float = 0.005) -> tuple[np.ndarray, np.ndarray]:
+    """Seed 000's reduction of a sorted event stream: one event drawn uniformly from each slot
+    (end - slot_s, end]. Returns (S,4) float64 [x, y, t_us since slot start, p in {-1,+1}]
+    (zeros for an empty slot) and the (S,) valid mask. Polarity 0/1 (TUM-VIE) maps to -1/+1."""
+    t_us = np.asarray(t_us)
+    ends = np.round(np.asarray(slot_end_s, dtype=np.float64) * 1e6)
+    starts = ends - round(slot_s * 1e6)
+    lo = np.searchsorted(t_us, starts, side="right")
+    hi = np.searchsorted(t_us, ends, side="right")
+    count = hi - lo
+    valid = count > 0
+    pick = lo + np.floor(rng.random(len(ends)) * count).astype(np.int64)
+    pick = np.where(valid, np.minimum(pick, len(t_us) - 1), 0)
+    out = np.zeros((len(ends), 4))
+    if len(t_us):
+        out[:, 0] = np.asarray(x)[pick]
+        out[:, 1] = np.asarray(y)[pick]
+        out[:, 2] = t_us[pick] - starts
+        out[:, 3] = np.where(np.asarray(p)[pick] > 0, 1.0, -1.0)
+    out[~valid] = 0.0
+    return out, valid
+
+
+def seed000_windows(imu_t: np.ndarray, gyro: np.ndarray, accel: np.ndarray, event_slots: np.ndarray,
+                    poses: np.ndarray, T: int = 50, stride: int = 10,
+                    prev_pose_noise: tuple[float, float] = (0.0, 0.0),
+                    rng: np.random.Generator | None = None,
+                    pose_valid: np.ndarray | None = None) -> dict:
+    """Seed 000 windows from per-IMU-sample streams of one sequence (any source).
+
+    imu_t (n,) s; gyro, accel (n,3); event_slots (n,4) from events_to_slots (row k = slot
+    ending at imu_t[k]); poses (n,7) ground truth [p, q xyzw] at imu_t; pose_valid (n,) marks
+    samples with ground truth (TUM-VIE mocap covers only part of a sequence): a window is kept
+    only if its end and its predecessor's end both have it. Layout: module docstring."""
+    n = len(imu_t)
+    ends = np.arange(T - 1 + stride, n, stride)
+    if pose_valid is not None:
+        ends = ends[pose_valid[ends] & pose_valid[ends - stride]]
+    poses = np.asarray(poses, dtype=np.float64).copy()
+    poses[:, 3:] = geometry.quat_continuous(geometry.quat_normalize(poses[:, 3:]))
+    per_sample = np.concatenate([event_slots, gyro, accel], 1)          # (n, 10)
+    idx = ends[:, None] - (T - 1) + np.arange(T)[None, :]             # (N, T)
+    prev = poses[ends - stride].copy()
+    rng = rng if rng is not None else np.random.default_rng(0)
+    if prev_pose_noise[0] > 0:
+        prev[:, :3] += rng.normal(0, prev_pose_noise[0], (len(prev), 3))
+    if prev_pose_noise[1] > 0:
+        dq = geometry.so3_exp(rng.normal(0, prev_pose_noise[1], (len(prev), 3)))
+        prev[:, 3:] = geometry.quat_mul(prev[:, 3:], dq)
+    win = np.concatenate([per_sample[idx], np.repeat(prev[:, None, :], T, axis=1)], 2)
+    return {"inputs": win.astype(np.float32), "targets": poses[ends].astype(np.float32),
+            "prev_pose": prev.astype(np.float32), "timestamps": np.asarray(imu_t, dtype=np.float64)[ends]}
 
 
 def seed000_dataset(num_sequences: int, seed: int, duration_s: float = 20.0, T: int = 50,
@@ -60,49 +111,67 @@ def seed000_dataset(num_sequences: int, seed: int, duration_s: float = 20.0, T: 
 
     prev_pose_noise = (metres, radians): std of Gaussian noise added to the previous-pose
     channels only (seed 000's exposure-bias trick); targets are never perturbed.
+    Also returns, per sequence, "imu" (synthetic.ImuData) and "initial_velocity" (3,) so the
+    IMU dead-reckoning baseline can be run on exactly the same data.
     """
     if num_sequences < 1 or T < 2 or stride < 1:
         raise ValueError("num_sequences >= 1, T >= 2 and stride >= 1 are required")
-    inputs, targets, prevs, stamps, seq_ids, shapes, gts = [], [], [], [], [], [], []
+    parts, shapes, gts, imus, v0s = [], [], [], [], []
     for i in range(num_sequences):
         shape = synthetic.SHAPES[i % len(synthetic.SHAPES)]
         seq = synthetic.generate_sequence(shape, seed=_seq_seed(seed, i), duration_s=duration_s,
                                           noise=imu_noise, camera=camera)
         traj = seq.motion.trajectory
-        n = len(traj)
-        # Windows end every `stride` samples from the first one that has a predecessor.
-        ends = np.arange(T - 1 + stride, n, stride)
-        if len(ends) == 0:
+        if len(traj) < T + stride:
             raise ValueError(f"duration_s={duration_s} is too short for T={T}, stride={stride}")
-        pose = np.concatenate([traj.positions, traj.quats_xyzw], 1)
         ev = seq.events
-        slot_start_us = np.round((traj.timestamps - np.diff(traj.timestamps, prepend=traj.timestamps[0] - 0.005)) * 1e6)
-        ev_t = np.where(ev.valid, ev.t_us - slot_start_us, 0.0)
-        per_sample = np.concatenate([
-            np.stack([ev.x, ev.y, ev_t, ev.p], 1).astype(np.float64),
-            seq.imu.gyro, seq.imu.accel], 1)                       # (n, 10)
-        idx = ends[:, None] - (T - 1) + np.arange(T)[None, :]      # (N, T)
-        prev = pose[ends - stride].copy()
-        rng = np.random.default_rng([seed, i, 7])
-        if prev_pose_noise[0] > 0:
-            prev[:, :3] += rng.normal(0, prev_pose_noise[0], (len(prev), 3))
-        if prev_pose_noise[1] > 0:
-            dq = geometry.so3_exp(rng.normal(0, prev_pose_noise[1], (len(prev), 3)))
-            prev[:, 3:] = geometry.quat_mul(prev[:, 3:], dq)
-        win = np.concatenate([per_sample[idx], np.repeat(prev[:, None, :], T, axis=1)], 2)
-        inputs.append(win.astype(np.float32))
-        targets.append(pose[ends].astype(np.float32))
-        prevs.append(prev.astype(np.float32))
-        stamps.append(traj.timestamps[ends])
-        seq_ids.append(np.full(len(ends), i, np.int32))
+        # Slot k is (t_{k-1}, t_k]; its event time is given relative to t_{k-1}.
+        slot_start_us = np.round(np.concatenate([[traj.timestamps[0] - 0.005], traj.timestamps[:-1]]) * 1e6)
+        slots = np.stack([ev.x, ev.y, np.where(ev.valid, ev.t_us - slot_start_us, 0), ev.p], 1).astype(np.float64)
+        w = seed000_windows(traj.timestamps, seq.imu.gyro, seq.imu.accel, slots,
+                            np.concatenate([traj.positions, traj.quats_xyzw], 1), T, stride,
+                            prev_pose_noise, np.random.default_rng([seed, i, 7]))
+        w["sequence_ids"] = np.full(len(w["timestamps"]), i, np.int32)
+        parts.append(w)
         shapes.append(shape)
         gts.append(traj)
-    return {
-        "inputs": np.concatenate(inputs), "targets": np.concatenate(targets),
-        "prev_pose": np.concatenate(prevs), "timestamps": np.concatenate(stamps),
-        "sequence_ids": np.concatenate(seq_ids), "shapes": shapes, "gt_trajectories": gts,
-        "channels": list(SEED000_CHANNELS),
-    }
+        imus.append(seq.imu)
+        v0s.append(seq.motion.velocity[0].copy())
+    out = {k: np.concatenate([w[k] for w in parts]) for k in parts[0]}
+    out.update({"shapes": shapes, "gt_trajectories": gts, "imu": imus, "initial_velocity": v0s,
+                "channels": list(SEED000_CHANNELS)})
+    return out
+
+
+def tumvie_seed000_windows(events_h5: str | Path, imu_txt: str | Path, mocap_txt: str | Path,
+                           T: int = 50, stride: int = 10, seed: int = 0,
+                           max_mocap_gap_s: float = 0.05) -> dict:
+    """Seed 000 windows from one TUM-VIE sequence (events h5, imu_data.txt, mocap_data.txt).
+
+    Events and IMU share the sensor clock (us); mocap is interpolated to the IMU stamps where
+    it exists (gaps longer than max_mocap_gap_s count as no ground truth, since TUM-VIE has
+    mocap only at the start and end of a sequence)."""
+    from edgevio.data import loaders
+
+    imu = loaders.read_tumvie_imu(imu_txt)
+    gt = loaders.read_tumvie_mocap(mocap_txt)
+    ev = loaders.read_tumvie_events(events_h5)
+    slots, _ = events_to_slots(ev.t_us, ev.x, ev.y, ev.p, imu.timestamps, np.random.default_rng(seed))
+    t = imu.timestamps
+    inside = (t >= gt.timestamps[0]) & (t <= gt.timestamps[-1])
+    j = np.clip(np.searchsorted(gt.timestamps, t, side="right"), 1, len(gt) - 1)
+    gap = gt.timestamps[j] - gt.timestamps[j - 1]
+    valid = inside & (gap <= max_mocap_gap_s)
+    poses = np.zeros((len(t), 7))
+    poses[:, 6] = 1.0
+    if valid.any():
+        g = gt.interpolate(t[valid])
+        poses[valid] = np.concatenate([g.positions, g.quats_xyzw], 1)
+    w = seed000_windows(t, imu.gyro, imu.accel, slots, poses, T, stride, pose_valid=valid)
+    if len(w["timestamps"]) == 0:
+        raise UserError(f"TUM-VIE mocap file {mocap_txt} covers no window of {T} IMU samples.")
+    w["channels"] = list(SEED000_CHANNELS)
+    return w
 
 
 def _seq_seed(seed: int, i: int) -> int:

@@ -46,3 +46,16 @@ def integrate_imu(timestamps: np.ndarray, gyro: np.ndarray, accel: np.ndarray, p
     p[0] = p0
     p[1:] = np.asarray(p0, dtype=np.float64) + np.cumsum(dp, axis=0)
     return Trajectory(t, p, q), v
+
+
+def seed000_baseline(dataset: dict, sequence_id: int) -> tuple[Trajectory, Trajectory]:
+    """(ground truth, dead reckoning) at the window-end stamps of one sequence of a
+    windows.seed000_dataset, started from the true initial state: the pair to pass to
+    edgevio.metrics.evaluate.evaluate_trajectories next to a model's own prediction."""
+    imu = dataset["imu"][sequence_id]
+    gt = dataset["gt_trajectories"][sequence_id]
+    est, _ = integrate_imu(imu.timestamps, imu.gyro, imu.accel, gt.positions[0],
+                           dataset["initial_velocity"][sequence_id], gt.quats_xyzw[0])
+    stamps = dataset["timestamps"][dataset["sequence_ids"] == sequence_id]
+    idx = np.searchsorted(imu.timestamps, stamps)
+    return gt.subset(idx), est.subset(idx)
