@@ -137,3 +137,29 @@ def test_evaluate_trajectories_report_is_json_clean():
     assert rep["ate_rmse_m"] < 1e-9 and rep["matched_poses"] == len(ref)
     assert rep["rpe_pairs"] == 0 and rep["rpe_trans_rmse_m"] is None
     assert rep["kitti_t_rel_pct"] is None
+
+
+hypothesis = pytest.importorskip("hypothesis", reason="hypothesis is a dev dependency")
+from hypothesis import given, settings, strategies as st  # noqa: E402
+
+
+@settings(max_examples=40, deadline=None)
+@given(rv=st.lists(st.floats(-3, 3), min_size=3, max_size=3),
+       t=st.lists(st.floats(-100, 100), min_size=3, max_size=3),
+       s=st.floats(0.2, 5.0), seed=st.integers(0, 2**16))
+def test_aligned_errors_invariant_to_a_global_similarity(rv, t, s, seed):
+    # Moving the estimate by any similarity must not change sim3-aligned ATE nor any RPE
+    # rotation error; se3 alignment never does worse than none.
+    rng = np.random.default_rng(seed)
+    ref = _traj(seed % 5, n=60)
+    noisy = Trajectory(ref.timestamps, ref.positions + rng.normal(0, 0.05, ref.positions.shape),
+                       geometry.quat_mul(ref.quats_xyzw, geometry.so3_exp(rng.normal(0, 0.02, (len(ref), 3)))))
+    R = geometry.quat_to_rotmat(geometry.so3_exp(np.array(rv)))
+    moved = _transform(noisy, R, np.array(t), s)
+    base = evaluate_trajectories(ref, noisy, align="sim3", delta=3)
+    got = evaluate_trajectories(ref, moved, align="sim3", delta=3)
+    assert got["ate_rmse_m"] == pytest.approx(base["ate_rmse_m"], rel=1e-6, abs=1e-9)
+    assert got["rpe_rot_rmse_deg"] == pytest.approx(base["rpe_rot_rmse_deg"], rel=1e-6, abs=1e-6)
+    r_se3 = evaluate_trajectories(ref, moved, align="se3")["ate_rmse_m"]
+    r_none = evaluate_trajectories(ref, moved, align="none")["ate_rmse_m"]
+    assert r_se3 <= r_none + 1e-9

@@ -202,9 +202,14 @@ def read_tumvie_events(path: str | Path, t_start_us: int | None = None, t_end_us
     """Events of a TUM-VIE h5 file, optionally only [t_start_us, t_end_us) using /ms_to_idx
     (ms_to_idx[k] = index of the first event with t >= k ms) so a slice reads only its part.
 
-    The real files are compressed with HDF5 filter plugins; install `hdf5plugin` and import
-    it before calling this if h5py reports an unavailable filter."""
+    The real files are compressed with HDF5 filter plugins: if the optional package
+    `hdf5plugin` is installed it is imported here, which registers them with h5py."""
     import h5py
+
+    try:  # optional: only needed for the compressed files TUM-VIE distributes
+        import hdf5plugin  # noqa: F401
+    except ImportError:
+        pass
 
     path = Path(path)
     if not path.is_file():

@@ -27,8 +27,16 @@ seed 000 (CSA event-VIO) contract, relied on by edgevio.zoo / edgevio.train:
     d["gt_trajectories"] list[Trajectory] full 200 Hz ground truth of each sequence (for ATE).
     d["channels"]       list[str]       SEED000_CHANNELS.
 
+    d["imu"], d["initial_velocity"]  per sequence, for the dead-reckoning baseline
+                  (edgevio.metrics.dead_reckoning.seed000_baseline).
+
 Sequence i uses shape SHAPES[i % 7] and its own seed stream [seed, i], so sequence i is the
 same whatever num_sequences is (train/test splits by sequence id stay stable).
+seed000_windows() builds the same layout from any per-IMU-sample streams, and
+tumvie_seed000_windows() from a TUM-VIE sequence's files (reads the whole event file).
+
+Also here: imu_odometry_dataset (seeds 002/004 IO net), horizon_dataset (seed 003),
+StandardScaler and export_calibration (the calibration .npz of DESIGN.md section 3).
 """
 
 from __future__ import annotations
