@@ -105,8 +105,11 @@ def test_bad_estimate_exits_2_with_one_sentence(pair, tmp_path, make, needle):
 
 
 def test_bad_delta_and_alignment_choice(pair):
-    r = run("--ref", pair / "ref.txt", "--est", pair / "est.txt", "--delta", 0)
-    assert r.exit_code == 2 and "--delta" in r.output
+    for bad in (["--delta", 0], ["--delta", 2.5], ["--delta", -1, "--delta-unit", "m"]):
+        r = run("--ref", pair / "ref.txt", "--est", pair / "est.txt", *bad)
+        assert r.exit_code == 2 and "--delta" in r.output, bad
+    r = run("--ref", pair / "ref.txt", "--est", pair / "est.txt", "--delta", 1.5, "--delta-unit", "m")
+    assert r.exit_code == 0 and "RPE (delta 1.5 m" in r.output
     r = run("--ref", pair / "ref.txt", "--est", pair / "est.txt", "--align", "affine")
     assert r.exit_code == 2
 

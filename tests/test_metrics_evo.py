@@ -91,3 +91,17 @@ def test_rpe_all_pairs_matches_evo(files):
                         delta_unit=evo_metrics.Unit.frames, all_pairs=True)
     m.process_data((er, ee))
     np.testing.assert_allclose(t_err, m.error, rtol=1e-6, atol=1e-12)
+
+
+@pytest.mark.parametrize("delta_m", [0.5, 2.0])
+def test_rpe_in_metres_matches_evo(files, delta_m):
+    ref_path, est_path = files
+    rep = evaluate_files(ref_path, est_path, align="se3", delta=delta_m, delta_unit="m")
+    er, ee = _evo_pair(ref_path, est_path, "se3")
+    kw = dict(delta=delta_m, delta_unit=evo_metrics.Unit.meters, all_pairs=False)
+    m = evo_metrics.RPE(evo_metrics.PoseRelation.translation_part, **kw)
+    m.process_data((er, ee))
+    assert rep["rpe_pairs"] == len(m.error) > 3
+    np.testing.assert_allclose(rep["rpe_trans_rmse_m"], m.get_statistic(evo_metrics.StatisticsType.rmse), rtol=1e-6)
+    rr = _evo_stat(evo_metrics.RPE(evo_metrics.PoseRelation.rotation_angle_deg, **kw), (er, ee))
+    np.testing.assert_allclose(rep["rpe_rot_rmse_deg"], rr, rtol=1e-6)

@@ -16,13 +16,16 @@ from edgevio.commands._common import emit_json, json_option
               help="Format of --est if it differs from --format (e.g. EuRoC reference, TUM estimate).")
 @click.option("--align", type=click.Choice(["se3", "sim3", "none"]), default="se3", show_default=True,
               help="Umeyama alignment of the estimate onto the reference before ATE/RPE.")
-@click.option("--delta", type=int, default=1, show_default=True, help="RPE pose-pair distance in frames.")
+@click.option("--delta", type=float, default=1, show_default=True, help="RPE pose-pair distance (see --delta-unit).")
+@click.option("--delta-unit", type=click.Choice(["f", "m"]), default="f", show_default=True,
+              help="Unit of --delta: f = frames, m = metres of travelled path (as evo_rpe).")
 @click.option("--max-diff", type=float, default=0.01, show_default=True, help="Max timestamp difference (s) for association.")
 @json_option
-def command(ref, est, fmt, est_fmt, align, delta, max_diff, json_path):
+def command(ref, est, fmt, est_fmt, align, delta, delta_unit, max_diff, json_path):
     """Trajectory error of EST against REF, with evo's definitions (ATE/ARE/RPE RMSE)."""
     from edgevio.metrics.evaluate import evaluate_files, render_summary
 
-    report = evaluate_files(ref, est, fmt=fmt, est_fmt=est_fmt, align=align, delta=delta, max_diff=max_diff)
+    report = evaluate_files(ref, est, fmt=fmt, est_fmt=est_fmt, align=align, delta=delta,
+                            max_diff=max_diff, delta_unit=delta_unit)
     click.echo(render_summary(report))
     emit_json(json_path, report)

@@ -21,15 +21,20 @@ from edgevio.metrics.kitti import kitti_metrics
 from edgevio.errors import UserError
 
 
-def evaluate_trajectories(ref: Trajectory, est: Trajectory, align: str = "se3", delta: int = 1,
-                          max_diff: float = 0.01) -> dict:
-    if delta < 1:
-        raise UserError(f"--delta must be at least 1 frame, got {delta}.")
+def evaluate_trajectories(ref: Trajectory, est: Trajectory, align: str = "se3", delta: float = 1,
+                          max_diff: float = 0.01, delta_unit: str = "f") -> dict:
+    if delta_unit not in ("f", "m"):
+        raise UserError(f"--delta-unit must be f (frames) or m (metres), got {delta_unit!r}.")
+    if delta_unit == "f" and (delta < 1 or int(delta) != delta):
+        raise UserError(f"--delta must be a whole number of frames >= 1, got {delta}.")
+    if delta_unit == "m" and not delta > 0:
+        raise UserError(f"--delta must be a positive distance in metres, got {delta}.")
+    delta = int(delta) if delta_unit == "f" else float(delta)
     r, e = associate(ref, est, max_diff=max_diff)
     e_al, a = align_traj(e, r, align)
     ate = ape.ate_errors(r, e_al)
     are = ape.are_errors_deg(r, e_al)
-    rt, rr = rpe.rpe_errors(r, e_al, delta)
+    rt, rr = rpe.rpe_errors(r, e_al, delta, unit=delta_unit)
     kit = kitti_metrics(r, e)
     report = {
         "ref_poses": len(ref), "est_poses": len(est), "matched_poses": len(r),
@@ -37,7 +42,7 @@ def evaluate_trajectories(ref: Trajectory, est: Trajectory, align: str = "se3", 
         "path_length_m": float(r.path_lengths()[-1]),
         "ate_rmse_m": ape.rmse(ate), "are_rmse_deg": ape.rmse(are),
         "ate": stats.summarize(ate), "are_deg": stats.summarize(are),
-        "rpe_delta_frames": delta, "rpe_pairs": int(len(rt)),
+        "rpe_delta": delta, "rpe_delta_unit": delta_unit, "rpe_pairs": int(len(rt)),
         "rpe_trans_rmse_m": ape.rmse(rt), "rpe_rot_rmse_deg": ape.rmse(rr),
         "kitti_t_rel_pct": kit["t_rel_pct"], "kitti_r_rel_deg_per_100m": kit["r_rel_deg_per_100m"],
         "kitti_segments": kit["segments"],
@@ -47,7 +52,7 @@ def evaluate_trajectories(ref: Trajectory, est: Trajectory, align: str = "se3", 
 
 
 def evaluate_files(ref_path: str | Path, est_path: str | Path, fmt: str = "tum", est_fmt: str | None = None,
-                   align: str = "se3", delta: int = 1, max_diff: float = 0.01) -> dict:
+                   align: str = "se3", delta: float = 1, max_diff: float = 0.01, delta_unit: str = "f") -> dict:
     ref = loaders.read_trajectory(ref_path, fmt)
     est = loaders.read_trajectory(est_path, est_fmt or fmt)
     if (fmt == "kitti") != ((est_fmt or fmt) == "kitti"):
@@ -55,7 +60,7 @@ def evaluate_files(ref_path: str | Path, est_path: str | Path, fmt: str = "tum",
     if fmt == "kitti" and len(ref) != len(est):
         raise UserError(f"KITTI poses files {ref_path} and {est_path} have {len(ref)} and {len(est)} "
                         "poses; they must correspond frame by frame.")
-    report = evaluate_trajectories(ref, est, align=align, delta=delta, max_diff=max_diff)
+    report = evaluate_trajectories(ref, est, align=align, delta=delta, max_diff=max_diff, delta_unit=delta_unit)
     report.update({"ref": Path(ref_path).name, "est": Path(est_path).name, "format": fmt,
                    "est_format": est_fmt or fmt})
     return report
@@ -68,7 +73,7 @@ def render_summary(report: dict) -> str:
         f"matched {report['matched_poses']} of {report['ref_poses']} ref / {report['est_poses']} est poses "
         f"(align {report['align']}, scale {report['align_scale']:.4f}, path {report['path_length_m']:.2f} m)",
         f"ATE rmse {f(report['ate_rmse_m'], 'm')}   ARE rmse {f(report['are_rmse_deg'], 'deg', digits=3)}",
-        f"RPE (delta {report['rpe_delta_frames']} frames, {report['rpe_pairs']} pairs) "
+        f"RPE (delta {report['rpe_delta']} {'frames' if report['rpe_delta_unit'] == 'f' else 'm'}, {report['rpe_pairs']} pairs) "
         f"trans rmse {f(report['rpe_trans_rmse_m'], 'm')}   rot rmse {f(report['rpe_rot_rmse_deg'], 'deg', digits=3)}",
     ]
     if report["kitti_segments"]:
