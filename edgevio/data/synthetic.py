@@ -284,15 +284,17 @@ def render_log_intensity(p: np.ndarray, q: np.ndarray, camera: Camera, texture: 
     out = np.empty((len(p), len(rays_c)), np.float32)
     R_wc = (geometry.quat_to_rotmat(q) @ R_BODY_CAM).astype(np.float32)
     p = np.asarray(p, dtype=np.float32)
+    # Ray-plane intersection as one projective map per frame: with d = R_wc r,
+    # X = p_x - p_z d_x / d_z = ((p_x R_2 - p_z R_0) . r) / (R_2 . r), same for Y.
+    px, py, pz = p[:, 0:1], p[:, 1:2], p[:, 2:3]
+    M = np.stack([px * R_wc[:, 2] - pz * R_wc[:, 0], py * R_wc[:, 2] - pz * R_wc[:, 1], R_wc[:, 2]], 1)
     for s in range(0, len(p), chunk):
-        d = np.matmul(rays_c[None], np.swapaxes(R_wc[s:s + chunk], 1, 2))  # (f, P, 3)
-        dz = d[..., 2]
+        h = np.matmul(rays_c[None], np.swapaxes(M[s:s + chunk], 1, 2))  # (f, P, 3)
+        dz = h[..., 2]
         # Rays that do not hit the plane (horizon in view) see a flat dim background.
         hit = dz < -1e-3
-        lam = p[s:s + chunk, 2:3] / np.minimum(dz, -1e-3)
-        X = p[s:s + chunk, None, 0] - lam * d[..., 0]
-        Y = p[s:s + chunk, None, 1] - lam * d[..., 1]
-        val = texture.sample(X, Y)
+        inv = 1.0 / np.minimum(dz, np.float32(-1e-3))
+        val = texture.sample(h[..., 0] * inv, h[..., 1] * inv)
         if not hit.all():
             val = np.where(hit, val, np.float32(np.log(0.05)))
         out[s:s + chunk] = val
