@@ -25,6 +25,11 @@ from edgevio.refint.arith import DEFAULT_ROUNDING, INT32_MAX, ROUNDING_MODES, qu
 ADD_LEFT_SHIFT = 20  # TFLite int8 ADD: inputs scaled by 2^20 before rescaling
 
 
+def left_shift_for(bound: int) -> int:
+    """Largest shift keeping |v| <= bound below 2^30 after v << shift (see program.py)."""
+    return max(0, 30 - int(bound).bit_length())
+
+
 @dataclass
 class QConst:
     """A dequantized constant: integer data, scale(s), zero point(s), per-channel axis."""
@@ -213,8 +218,13 @@ class _Lowering:
         self.steps.append(step)
         return step
 
-    def requant_params(self, s_in: float, s_out: float) -> tuple[int, int]:
-        return quantize_multiplier(s_in / s_out)
+    def emit_requantize(self, node, x: str, y: str, suffix: str = "") -> None:
+        """y = x in y's scale and zero point."""
+        tx, ty = self.tensors[x], self.tensors[y]
+        ls = left_shift_for(255)
+        m, sh = quantize_multiplier(tx.scale / ty.scale / 2.0 ** ls)
+        self.emit("requantize", node, [x], [y], {"x_zp": tx.zero_point, "y_zp": ty.zero_point, "left_shift": ls,
+                                                  "mult": m, "shift": sh}, suffix=suffix)
 
     def finish_output(self, node, y: str, s_y: float, zp_y: int, extra_qs) -> None:
         """Extra Q consumers of the same float tensor with other qparams: requantize steps."""
@@ -224,8 +234,7 @@ class _Lowering:
                 self.alias[q.output[0]] = y
                 continue
             out = self.add_tensor(q.output[0], self.tensors[y].shape, s2, zp2)
-            m, sh = self.requant_params(s_y, s2)
-            self.emit("requantize", node, [y], [out], {"x_zp": zp_y, "y_zp": zp2, "mult": m, "shift": sh}, suffix="_requant")
+            self.emit_requantize(node, y, out, "_requant")
 
     def const_tensor(self, qc: QConst, node) -> str:
         """An int8 per-tensor constant operand (add/mul/concat) as a const tensor."""
@@ -320,8 +329,7 @@ class _Lowering:
             self.alias[node.output[0]] = x
             return
         y = self.add_tensor(node.output[0], t.shape, s_y, zp_y)
-        m, sh = self.requant_params(t.scale, s_y)
-        self.emit("requantize", node, [x], [y], {"x_zp": t.zero_point, "y_zp": zp_y, "mult": m, "shift": sh})
+        self.emit_requantize(node, x, y)
 
     def _outputs(self) -> None:
         for vo in self.model.graph.output:
@@ -481,8 +489,9 @@ class _Lowering:
         except ValueError:
             raise self.fail(node, f"operand shapes {ta.shape} and {tb.shape} do not broadcast.") from None
         if op == "mul":
-            m, sh = quantize_multiplier(ta.scale * tb.scale / s_y)
-            params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "y_mult": m, "y_shift": sh}
+            ls = left_shift_for(255 * 255)
+            m, sh = quantize_multiplier(ta.scale * tb.scale / s_y / 2.0 ** ls)
+            params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "left_shift": ls, "y_mult": m, "y_shift": sh}
         else:
             twice_max = 2.0 * max(ta.scale, tb.scale)
             am, ash = quantize_multiplier(ta.scale / twice_max)
@@ -560,8 +569,10 @@ class _Lowering:
         y, s_y, zp_y, extra = self.output_q(node)
         d = np.arange(256, dtype=np.float64)
         exp_table = np.rint(np.exp(-d * xt.scale) * (1 << 16)).astype(np.int32)
-        m, sh = quantize_multiplier(2.0 ** -15 / s_y)
-        self.emit("softmax", node, [x], [y], {"axis": rank - 1, "x_zp": xt.zero_point, "y_zp": zp_y, "y_mult": m, "y_shift": sh},
+        ls = left_shift_for(1 << 15)
+        m, sh = quantize_multiplier(2.0 ** -15 / s_y / 2.0 ** ls)
+        self.emit("softmax", node, [x], [y], {"axis": rank - 1, "x_zp": xt.zero_point, "y_zp": zp_y, "left_shift": ls,
+                                              "y_mult": m, "y_shift": sh},
                   {"exp_table": exp_table})
         self.finish_output(node, y, s_y, zp_y, extra)
 
@@ -571,12 +582,13 @@ class _Lowering:
         rank = len(self.tensors[y].shape)
         axis = int(attr(node, "axis")) % rank
         per_input = []
+        ls = left_shift_for(255)
         for x in xs:
             t = self.tensors[x]
             ident = abs(t.scale - s_y) <= 1e-12 * s_y and t.zero_point == zp_y
-            m, sh = (0, 0) if ident else quantize_multiplier(t.scale / s_y)
+            m, sh = (0, 0) if ident else quantize_multiplier(t.scale / s_y / 2.0 ** ls)
             per_input.append({"zp": t.zero_point, "mult": m, "shift": sh, "identity": bool(ident)})
-        self.emit("concat", node, xs, [y], {"axis": axis, "y_zp": zp_y, "inputs": per_input})
+        self.emit("concat", node, xs, [y], {"axis": axis, "y_zp": zp_y, "left_shift": ls, "inputs": per_input})
         self.finish_output(node, y, s_y, zp_y, extra)
 
     # ---- pools and reductions ---------------------------------------------------------------
@@ -597,14 +609,14 @@ class _Lowering:
             target = y if same else self.add_tensor(self.fresh(f"{y}_maxpool"), self.tensors[y].shape, xt.scale, xt.zero_point)
             self.emit("maxpool", node, [x], [target], params)
             if not same:
-                m, sh = quantize_multiplier(xt.scale / s_y)
-                self.emit("requantize", node, [target], [y], {"x_zp": xt.zero_point, "y_zp": zp_y, "mult": m, "shift": sh}, suffix="_requant")
+                self.emit_requantize(node, target, y, "_requant")
         else:
             taps = int(kernel[0]) * int(kernel[1])
             counts = np.arange(taps + 1, dtype=np.float64)
             counts[0] = np.inf  # never used: every window has at least one real tap
-            mult, shift = quantize_multipliers(xt.scale / (s_y * counts))
-            params.update({"count_include_pad": int(count_include_pad), "x_zp": xt.zero_point, "y_zp": zp_y})
+            ls = left_shift_for(255 * taps)
+            mult, shift = quantize_multipliers(xt.scale / (s_y * counts) / 2.0 ** ls)
+            params.update({"count_include_pad": int(count_include_pad), "x_zp": xt.zero_point, "y_zp": zp_y, "left_shift": ls})
             self.emit("avgpool", node, [x], [y], params, {"multiplier": mult, "shift": shift})
         self.finish_output(node, y, s_y, zp_y, extra)
 
@@ -679,8 +691,7 @@ class _Lowering:
         target = y if same else self.add_tensor(self.fresh(f"{y}_{op}"), self.tensors[y].shape, xt.scale, xt.zero_point)
         self.emit(op, node, [x], [target], params)
         if not same:
-            m, sh = quantize_multiplier(xt.scale / s_y)
-            self.emit("requantize", node, [target], [y], {"x_zp": xt.zero_point, "y_zp": zp_y, "mult": m, "shift": sh}, suffix="_requant")
+            self.emit_requantize(node, target, y, "_requant")
         self.finish_output(node, y, s_y, zp_y, extra)
 
     def op_reshape(self, node) -> None:
@@ -770,8 +781,7 @@ class _Lowering:
             target = y if same else self.add_tensor(self.fresh(f"{y}_slice"), self.tensors[y].shape, xt.scale, xt.zero_point)
             self.emit("slice", node, [x], [target], p, suffix=f"_{i}")
             if not same:
-                m, sh = quantize_multiplier(xt.scale / s_y)
-                self.emit("requantize", node, [target], [y], {"x_zp": xt.zero_point, "y_zp": zp_y, "mult": m, "shift": sh}, suffix=f"_{i}_requant")
+                self.emit_requantize(node, target, y, f"_{i}_requant")
             self.finish_output(node, y, s_y, zp_y, extra)
             start += size
 

@@ -23,32 +23,40 @@ add, sub    inputs [a, b] (numpy broadcasting to y's shape; either may be a cons
             y_mult, y_shift, act_min, act_max (TFLite int8 ADD):
             sa = requant((a - a_zp) << left_shift, a_mult, a_shift), likewise sb;
             y = clamp(requant(sa +/- sb, y_mult, y_shift) + y_zp).
-mul         inputs [a, b] broadcasting. params a_zp, b_zp, y_zp, y_mult, y_shift, act_min,
-            act_max: y = clamp(requant((a - a_zp) * (b - b_zp), y_mult, y_shift) + y_zp).
-requantize  inputs [x]. params x_zp, y_zp, mult, shift: y = sat8(requant(x - x_zp, M, s) + y_zp).
+mul         inputs [a, b] broadcasting. params a_zp, b_zp, y_zp, left_shift, y_mult, y_shift,
+            act_min, act_max:
+            y = clamp(requant(((a - a_zp) * (b - b_zp)) << left_shift, y_mult, y_shift) + y_zp).
+requantize  inputs [x]. params x_zp, y_zp, left_shift, mult, shift:
+            y = sat8(requant((x - x_zp) << left_shift, M, s) + y_zp).
 concat      inputs [x0, x1, ...], params axis, and per input: zp, mult, shift, (identity flag
-            when the input already has y's scale and zero point). Each input is requantized
-            as `requantize` into y's qparams, then placed along axis.
+            when the input already has y's scale and zero point), and one left_shift. Each
+            input is requantized as `requantize` into y's qparams, then placed along axis.
 lut         inputs [x], consts table int8 (256,): y = table[x + 128]. Every elementwise
             function of one int8 input (sigmoid, tanh, hardswish, leaky relu, relu with a
             scale change, ...). Table entries are computed in float64 once, at lowering.
 maxpool     inputs [x (1,C,H,W)], params kernel [kh, kw], strides, pads, dilations.
             Padded taps are ignored (-inf). y has x's qparams.
 avgpool     inputs [x (1,C,H,W)], params kernel, strides, pads, count_include_pad, x_zp, y_zp,
-            consts multiplier (kh*kw+1,), shift (kh*kw+1,) indexed by the number of taps
-            counted at that position: y = sat8(requant(sum(x - x_zp), M[n], s[n]) + y_zp),
-            M[n], s[n] = quantize_multiplier(x_scale / (y_scale * n)).
+            left_shift, consts multiplier (kh*kw+1,), shift (kh*kw+1,) indexed by the number
+            of taps counted at that position:
+            y = sat8(requant(sum(x - x_zp) << left_shift, M[n], s[n]) + y_zp),
+            M[n], s[n] = quantize_multiplier(x_scale / (y_scale * n) / 2^left_shift).
             GlobalAveragePool and ReduceMean over trailing spatial axes lower to this.
 softmax     inputs [x], params axis (last), x_zp, y_zp, y_mult, y_shift; consts exp_table
             int32 (256,): exp_table[d] = round(exp(-d * x_scale) * 2^16).
             d = max(x) - x along axis; e = exp_table[d]; S = sum e (int32);
             p = (e * 2^15 + S // 2) // S (int64, a Q15 probability);
-            y = sat8(requant(p, y_mult, y_shift) + y_zp), y_mult/shift from 2^-15 / y_scale.
+            y = sat8(requant(p << left_shift, y_mult, y_shift) + y_zp), y_mult/shift from
+            2^-15 / y_scale / 2^left_shift.
 reshape     inputs [x]: y = x with y's shape (pure data movement; same qparams).
 transpose   inputs [x], params perm.
 pad         inputs [x], params pads (ONNX order: begins then ends, per axis), value (int8).
 slice       inputs [x], params starts, ends, steps: one entry per axis of x, normalized
             (0 <= start, end <= dim, step >= 1): y = x[start:end:step, ...].
+
+left_shift (mul, requantize, concat, avgpool, softmax) is chosen at lowering so the shifted
+value still fits int32 (|v| << left_shift < 2^31): it gives "double" rounding's first
+rounding (SRDHM) enough bits; with "single" rounding it changes nothing.
 
 conv, maxpool and avgpool also carry x_shape4 / y_shape4: the (1, C, H, W) view of x and y
 (1-D: H = 1); reshape y to the y tensor's shape afterwards. The tensor table holds every

@@ -54,7 +54,7 @@ def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None) -> None:
         elif op == "mul":
             y = K.mul(xs[0], xs[1], p, rounding)
         elif op == "requantize":
-            y = K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding)
+            y = K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding, p["left_shift"])
         elif op == "concat":
             y = K.concat(xs, p, rounding)
         elif op == "lut":

@@ -74,12 +74,12 @@ def add_sub(a, b, p, rounding, subtract=False):
 
 def mul(a, b, p, rounding):
     prod = (a.astype(np.int64) - p["a_zp"]) * (b.astype(np.int64) - p["b_zp"])
-    y = requant(prod, p["y_mult"], p["y_shift"], rounding)
+    y = requant(prod << p["left_shift"], p["y_mult"], p["y_shift"], rounding)
     return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
 
 
-def requantize(x, zp_in, zp_out, mult, shift, rounding):
-    y = requant(x.astype(np.int64) - zp_in, mult, shift, rounding)
+def requantize(x, zp_in, zp_out, mult, shift, rounding, left_shift=0):
+    y = requant((x.astype(np.int64) - zp_in) << left_shift, mult, shift, rounding)
     return _clamp8(y + zp_out)
 
 
@@ -89,7 +89,7 @@ def concat(xs, p, rounding):
     # a const input has batch 1: repeat it for every sample
     xs = [np.broadcast_to(x, (n,) + x.shape[1:]) if x.shape[0] == 1 else x for x in xs]
     for x, q in zip(xs, p["inputs"]):
-        parts.append(x if q["identity"] else requantize(x, q["zp"], p["y_zp"], q["mult"], q["shift"], rounding))
+        parts.append(x if q["identity"] else requantize(x, q["zp"], p["y_zp"], q["mult"], q["shift"], rounding, p["left_shift"]))
     return np.concatenate(parts, axis=p["axis"])
 
 
@@ -114,7 +114,7 @@ def avgpool(x, multiplier, shift, p, rounding):
     else:
         ones = _pad4(np.ones((1, 1) + x.shape[2:]), p["pads"], 0.0)
         count = _windows(ones, (kh, kw), p["strides"], (1, 1)).sum(axis=(4, 5))[0, 0].astype(np.int64)
-    y = requant(total, multiplier[count], shift[count], rounding)
+    y = requant(total << p["left_shift"], multiplier[count], shift[count], rounding)
     return _clamp8(y + p["y_zp"])
 
 
@@ -124,7 +124,7 @@ def softmax(x, exp_table, p, rounding):
     e = exp_table[d].astype(np.int64)
     s = e.sum(axis=axis, keepdims=True)
     prob = (e * (1 << 15) + s // 2) // s
-    y = requant(prob, p["y_mult"], p["y_shift"], rounding)
+    y = requant(prob << p["left_shift"], p["y_mult"], p["y_shift"], rounding)
     return _clamp8(y + p["y_zp"])
 
 

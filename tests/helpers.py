@@ -1,0 +1,37 @@
+"""Test helpers: quantize the test models once per session, run onnxruntime per sample."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+
+from edgevio.lower.program import Program
+
+
+def ort_session(model):
+    so = ort.SessionOptions()
+    so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    so.log_severity_level = 3
+    data = model.SerializeToString() if isinstance(model, onnx.ModelProto) else open(model, "rb").read()
+    return ort.InferenceSession(data, so, providers=["CPUExecutionProvider"])
+
+
+def ort_run(model, inputs: dict[str, np.ndarray], outputs: list[str] | None = None) -> dict[str, np.ndarray]:
+    """Per-sample onnxruntime run (models are exported with batch 1)."""
+    sess = ort_session(model)
+    names = outputs or [o.name for o in sess.get_outputs()]
+    n = len(next(iter(inputs.values())))
+    rows = [sess.run(names, {k: v[i:i + 1] for k, v in inputs.items()}) for i in range(n)]
+    return {k: np.concatenate([r[j] for r in rows]) for j, k in enumerate(names)}
+
+
+def requantize_float(prog: Program, tensor: str, values: np.ndarray) -> np.ndarray:
+    """Float values already on the tensor's grid -> its int8 codes."""
+    t = prog.tensors[tensor]
+    return np.clip(np.rint(values / np.float32(t.scale)) + t.zero_point, -128, 127).astype(np.int16)
+
+
+def agreement(a: np.ndarray, b: np.ndarray) -> tuple[int, float]:
+    d = np.abs(a.astype(np.int32) - b.astype(np.int32))
+    return int(d.max()), float((d == 0).mean())

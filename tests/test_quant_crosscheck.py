@@ -1,0 +1,123 @@
+"""Quantize -> lower -> reference interpreter, cross-checked against onnxruntime on the same
+QDQ model: at most 1 LSB apart on every element, at least 98% identical."""
+
+import numpy as np
+import onnx
+import pytest
+
+from edgevio import testmodels
+from edgevio.lower.from_qdq import lower_qdq
+from edgevio.lower.program import Program
+from edgevio.refint.interpreter import _const_env, _execute, quantize_inputs, run_program
+from helpers import agreement, ort_run, requantize_float
+
+
+@pytest.mark.parametrize("name", testmodels.NAMES)
+def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
+    _, _, qpath = quantized_models[name]
+    prog = lower_qdq(qpath)
+    held_out = testmodels.calibration(name, 120, seed=99)
+    ref = run_program(prog, quantize_inputs(prog, held_out))
+    ort_out = ort_run(qpath, held_out)
+    for fname, qname in prog.float_outputs.items():
+        expect = requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape)
+        worst, same = agreement(ref[qname], expect)
+        assert worst <= 1 and same >= 0.98, f"{name}/{fname}: max diff {worst} LSB, {same:.2%} identical"
+
+
+def _isolated_step_agreement(qpath, prog: Program, data, rounding):
+    """Feed each step onnxruntime's own int8 inputs: the kernel-level cross-check."""
+    model = onnx.load(str(qpath))
+    names = [t for t, v in prog.tensors.items() if v.kind != "const"]
+    have = {o.name for o in model.graph.output}
+    model.graph.output.extend(onnx.helper.make_tensor_value_info(t, onnx.TensorProto.INT8, None) for t in names if t not in have)
+    got = ort_run(model, data, names)
+    n = len(next(iter(data.values())))
+    results = {}
+    for step in prog.steps:
+        ins = [i for i in step.inputs if prog.tensors[i].kind != "const"]
+        sub = Program(prog.tensors, [step], ins, step.outputs, prog.consts, rounding)
+        env = _const_env(prog)
+        env.update({i: got[i] for i in ins})
+        _execute(sub, env, n)
+        out = step.outputs[0]
+        results[step.name] = agreement(env[out].reshape(got[out].shape), got[out])
+    return results
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("name", ["depthwise_pools", "residual_add", "concat_scales", "gated_temporal"])
+def test_every_integer_step_matches_onnxruntime_in_isolation(quantized_models, name, rounding):
+    _, _, qpath = quantized_models[name]
+    prog = lower_qdq(qpath, rounding)
+    res = _isolated_step_agreement(qpath, prog, testmodels.calibration(name, 40, seed=5), rounding)
+    for step, (worst, same) in res.items():
+        assert worst <= 1 and same >= 0.98, f"{name} step {step}: max {worst} LSB, {same:.2%} identical ({rounding})"
+
+
+def _ort_quantize_static(fpath, data, out):
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(CalibrationDataReader):
+        def __init__(self):
+            self.it = iter([{k: v[i:i + 1] for k, v in data.items()} for i in range(len(data["x"]))])
+
+        def get_next(self):
+            return next(self.it, None)
+
+    quantize_static(str(fpath), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8)
+
+
+@pytest.mark.parametrize("name", ["conv1d", "mlp", "depthwise_pools"])
+def test_onnxruntime_quantized_models_lower_and_agree(quantized_models, tmp_path, name):
+    """Users bring QDQ models from onnxruntime's quantizer too (constant Q nodes, fused Relu)."""
+    fpath, _, _ = quantized_models[name]
+    qpath = tmp_path / "ort.q.onnx"
+    _ort_quantize_static(fpath, testmodels.calibration(name, 64), qpath)
+    prog = lower_qdq(qpath)
+    held_out = testmodels.calibration(name, 100, seed=3)
+    ref = run_program(prog, quantize_inputs(prog, held_out))
+    ort_out = ort_run(qpath, held_out)
+    qname = prog.float_outputs["y"]
+    worst, same = agreement(ref[qname], requantize_float(prog, qname, ort_out["y"]).reshape(ref[qname].shape))
+    assert worst <= 1 and same >= 0.98, f"{name}: max {worst} LSB, {same:.2%} identical"
+
+
+def test_program_round_trips_exactly(quantized_models, tmp_path):
+    _, _, qpath = quantized_models["depthwise_pools"]
+    prog = lower_qdq(qpath)
+    prog.save(tmp_path)
+    again = Program.load(tmp_path)
+    assert again.to_json() == prog.to_json()
+    assert set(again.consts) == set(prog.consts)
+    for k, v in prog.consts.items():
+        assert again.consts[k].dtype == v.dtype and np.array_equal(again.consts[k], v)
+    x = quantize_inputs(prog, testmodels.calibration("depthwise_pools", 8, seed=1))
+    a, b = run_program(prog, x), run_program(again, x)
+    assert all(np.array_equal(a[k], b[k]) for k in a)
+    first = (tmp_path / "program.json").read_bytes()
+    again.save(tmp_path)
+    assert (tmp_path / "program.json").read_bytes() == first
+
+
+def test_rounding_mode_is_recorded_and_changes_results(quantized_models):
+    _, _, qpath = quantized_models["mlp"]
+    single, double = lower_qdq(qpath, "single"), lower_qdq(qpath, "double")
+    assert single.to_json()["rounding"] == "single" and double.to_json()["rounding"] == "double"
+    x = quantize_inputs(single, testmodels.calibration("mlp", 300, seed=2))
+    a, b = run_program(single, x), run_program(double, x)
+    k = single.outputs[0]
+    worst, same = agreement(a[k], b[k])
+    assert same < 1.0  # the modes really differ on some elements ...
+    assert same > 0.5  # ... but they are the same arithmetic up to the second rounding
+
+
+def test_batched_and_per_sample_execution_agree(quantized_models):
+    _, _, qpath = quantized_models["gated_temporal"]
+    prog = lower_qdq(qpath)
+    x = quantize_inputs(prog, testmodels.calibration("gated_temporal", 6, seed=4))
+    batched = run_program(prog, x)
+    one_by_one = [run_program(prog, {k: v[i:i + 1] for k, v in x.items()}) for i in range(6)]
+    for k in batched:
+        assert np.array_equal(batched[k], np.concatenate([o[k] for o in one_by_one]))
