@@ -79,6 +79,11 @@ def c_int(v: int) -> str:
     return "(-2147483647 - 1)" if v == -(2**31) else str(v)
 
 
+def ls(p: dict) -> int:
+    # Programs lowered before left_shift existed for these ops mean 0 (no shift).
+    return int(p.get("left_shift", 0))
+
+
 def _contig(shape) -> list[int]:
     strides, acc = [], 1
     for d in reversed(shape):
@@ -212,11 +217,11 @@ class Emitter:
             calls.append(f"ev_add(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "mul":
             bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
-            decls.append(f"static const ev_mul_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, "
+            decls.append(f"static const ev_mul_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, {ls(p)}, "
                          f"{c_int(p['y_mult'])}, {p['y_shift']}, {p['act_min']}, {p['act_max']}, {self.rounding}}};")
             calls.append(f"ev_mul(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "requantize":
-            decls.append(f"static const ev_requantize_params {P} = {{{yt.size}, {p['x_zp']}, {p['y_zp']}, "
+            decls.append(f"static const ev_requantize_params {P} = {{{yt.size}, {p['x_zp']}, {p['y_zp']}, {ls(p)}, "
                          f"{c_int(p['mult'])}, {p['shift']}, {self.rounding}}};")
             calls.append(f"ev_requantize(&{P}, {xs[0]}, {yp});")
         elif op == "concat":
@@ -229,7 +234,7 @@ class Emitter:
                 rows.append(f"{{{inner}, {q.get('zp', 0)}, {c_int(q.get('mult', 0))}, {q.get('shift', 0)}, "
                             f"{1 if q.get('identity') else 0}}}")
             decls.append(f"static const ev_concat_input {P}_in[{len(rows)}] = {{{', '.join(rows)}}};")
-            decls.append(f"static const ev_concat_params {P} = {{{len(rows)}, {outer}, {p['y_zp']}, {self.rounding}, {P}_in}};")
+            decls.append(f"static const ev_concat_params {P} = {{{len(rows)}, {outer}, {p['y_zp']}, {ls(p)}, {self.rounding}, {P}_in}};")
             calls.append(f"{{ const int8_t *const xs[{len(xs)}] = {{{', '.join(xs)}}}; ev_concat(&{P}, xs, {yp}); }}")
         elif op == "lut":
             calls.append(f"ev_lut({yt.size}, {c['table']}, {xs[0]}, {yp});")
@@ -244,13 +249,13 @@ class Emitter:
                 calls.append(f"ev_maxpool(&{P}, {xs[0]}, {yp});")
             else:
                 decls.append(f"static const ev_avgpool_params {P} = {{{geom}, {1 if p['count_include_pad'] else 0}, "
-                             f"{p['x_zp']}, {p['y_zp']}, {self.rounding}}};")
+                             f"{p['x_zp']}, {p['y_zp']}, {ls(p)}, {self.rounding}}};")
                 calls.append(f"ev_avgpool(&{P}, {xs[0]}, {c['multiplier']}, {c['shift']}, {yp});")
         elif op == "softmax":
             rank = len(yt.shape)
             axis = int(p["axis"]) % rank
             decls.append(f"static const ev_softmax_params {P} = {{{_prod(yt.shape[:axis])}, {yt.shape[axis]}, "
-                         f"{_prod(yt.shape[axis + 1:])}, {p['y_zp']}, {c_int(p['y_mult'])}, {p['y_shift']}, {self.rounding}}};")
+                         f"{_prod(yt.shape[axis + 1:])}, {p['y_zp']}, {ls(p)}, {c_int(p['y_mult'])}, {p['y_shift']}, {self.rounding}}};")
             calls.append(f"ev_softmax(&{P}, {c['exp_table']}, {xs[0]}, {yp});")
         elif op == "reshape":
             if yp != xs[0]:  # aliased by the planner: same bytes, nothing to move

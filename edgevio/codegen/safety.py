@@ -39,6 +39,14 @@ def _refuse(step: Step, bound: int, why: str) -> None:
                     "split the layer or narrow its input range.")
 
 
+def _shifted(step: Step, v: int, ls: int, why: str) -> int:
+    if not 0 <= ls <= 31:
+        raise UserError(f"step {step.name!r} has left_shift {ls} outside [0, 31].")
+    if v << ls > LIMIT:
+        _refuse(step, v << ls, why)
+    return v << ls
+
+
 def step_bound(program: Program, step: Step) -> int:
     """Largest |int32 intermediate| the step can produce; raises UserError past int32."""
     p, c = step.params, {r: program.consts[k] for r, k in step.consts.items()}
@@ -59,21 +67,24 @@ def step_bound(program: Program, step: Step) -> int:
         if bound > LIMIT:
             _refuse(step, bound, "(x - zp) << left_shift")
         return bound
+    ls = int(p.get("left_shift", 0))
     if op == "mul":
         _check_multipliers(step, p["y_mult"], p["y_shift"])
-        return _xmax(p["a_zp"]) * _xmax(p["b_zp"])
+        return _shifted(step, _xmax(p["a_zp"]) * _xmax(p["b_zp"]), ls, "(a - a_zp) * (b - b_zp) << left_shift")
     if op == "requantize":
         _check_multipliers(step, p["mult"], p["shift"])
-        return _xmax(p["x_zp"])
+        return _shifted(step, _xmax(p["x_zp"]), ls, "(x - x_zp) << left_shift")
     if op == "concat":
+        worst = 0
         for q in p["inputs"]:
             if not q.get("identity"):
                 _check_multipliers(step, q["mult"], q["shift"])
-        return 255
+                worst = max(worst, _xmax(q["zp"]))
+        return _shifted(step, worst, ls, "(x - zp) << left_shift")
     if op == "avgpool":
         kh, kw = p["kernel"]
         _check_multipliers(step, c["multiplier"], c["shift"])
-        return _xmax(p["x_zp"]) * kh * kw
+        return _shifted(step, _xmax(p["x_zp"]) * kh * kw, ls, "sum(x - x_zp) << left_shift")
     if op == "softmax":
         y_shape = program.tensors[step.outputs[0]].shape
         n = y_shape[p["axis"] % len(y_shape)]
@@ -86,7 +97,7 @@ def step_bound(program: Program, step: Step) -> int:
             _refuse(step, bound, "the sum of exp table entries along the axis")
         if e[0] == 0:
             raise UserError(f"step {step.name!r} has exp_table[0] = 0, so the softmax sum can be 0.")
-        return bound
+        return max(bound, _shifted(step, 1 << 15, ls, "the Q15 probability << left_shift"))
     return 0
 
 

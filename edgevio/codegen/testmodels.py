@@ -70,16 +70,18 @@ class _B:
                                             "left_shift": 20, "a_mult": am, "a_shift": ash, "b_mult": bm, "b_shift": bsh,
                                             "y_mult": ym, "y_shift": ysh, "act_min": -128, "act_max": 127})
 
-    def mul(self, name, a, b, y):
+    def mul(self, name, a, b, y, ls=10):
         at, bt, yt = self.t[a], self.t[b], self.t[y]
-        ym, ysh = quantize_multiplier(at.scale * bt.scale / yt.scale)
+        ym, ysh = quantize_multiplier(at.scale * bt.scale / yt.scale / 2**ls)
         self.add_step("mul", name, [a, b], y, {"a_zp": at.zero_point, "b_zp": bt.zero_point, "y_zp": yt.zero_point,
-                                               "y_mult": ym, "y_shift": ysh, "act_min": -100, "act_max": 120})
+                                               "left_shift": ls, "y_mult": ym, "y_shift": ysh, "act_min": -100,
+                                               "act_max": 120})
 
-    def requantize(self, name, x, y):
+    def requantize(self, name, x, y, ls=8):
         xt, yt = self.t[x], self.t[y]
-        m, s = quantize_multiplier(xt.scale / yt.scale)
-        self.add_step("requantize", name, [x], y, {"x_zp": xt.zero_point, "y_zp": yt.zero_point, "mult": m, "shift": s})
+        m, s = quantize_multiplier(xt.scale / yt.scale / 2**ls)
+        self.add_step("requantize", name, [x], y, {"x_zp": xt.zero_point, "y_zp": yt.zero_point, "left_shift": ls,
+                                                   "mult": m, "shift": s})
 
     def lut(self, name, x, y):
         xt, yt = self.t[x], self.t[y]
@@ -97,8 +99,9 @@ class _B:
         if op == "maxpool":
             p["dilations"] = [1, 1]
         else:
-            p.update({"count_include_pad": include_pad, "x_zp": xt.zero_point, "y_zp": yt.zero_point})
-            pairs = [(0, 0)] + [quantize_multiplier(xt.scale / (yt.scale * n)) for n in range(1, k * k + 1)]
+            ls = 12
+            p.update({"count_include_pad": include_pad, "x_zp": xt.zero_point, "y_zp": yt.zero_point, "left_shift": ls})
+            pairs = [(0, 0)] + [quantize_multiplier(xt.scale / (yt.scale * n) / 2**ls) for n in range(1, k * k + 1)]
             self.consts[f"{name}.multiplier"] = np.array([a for a, _ in pairs], dtype=np.int32)
             self.consts[f"{name}.shift"] = np.array([b for _, b in pairs], dtype=np.int32)
             consts = {"multiplier": f"{name}.multiplier", "shift": f"{name}.shift"}
@@ -108,9 +111,9 @@ class _B:
         xt, yt = self.t[x], self.t[y]
         table = np.array([round(math.exp(-d * xt.scale) * 2**16) for d in range(256)], dtype=np.int32)
         self.consts[f"{name}.exp_table"] = table
-        m, s = quantize_multiplier(2.0**-15 / yt.scale)
+        m, s = quantize_multiplier(2.0**-15 / yt.scale / 2**15)
         self.add_step("softmax", name, [x], y, {"axis": -1, "x_zp": xt.zero_point, "y_zp": yt.zero_point,
-                                                "y_mult": m, "y_shift": s}, {"exp_table": f"{name}.exp_table"})
+                                                "left_shift": 15, "y_mult": m, "y_shift": s}, {"exp_table": f"{name}.exp_table"})
 
     def program(self, inputs, outputs) -> Program:
         for n in inputs:
@@ -142,8 +145,8 @@ def allops(seed: int = 0, rounding: str = "double") -> Program:
     b.pool("avgpool", "pool_avg", "c2", "ap", 3, 1, [1, 1, 1, 1])
     b.tensor("cc", (1, 16, 4, 4))
     b.t["cc"].scale, b.t["cc"].zero_point = b.t["m1"].scale, b.t["m1"].zero_point
-    m, s = quantize_multiplier(b.t["ap"].scale / b.t["cc"].scale)
-    b.add_step("concat", "cat", ["m1", "ap"], "cc", {"axis": 1, "y_zp": b.t["cc"].zero_point, "inputs": [
+    m, s = quantize_multiplier(b.t["ap"].scale / b.t["cc"].scale / 2**16)
+    b.add_step("concat", "cat", ["m1", "ap"], "cc", {"axis": 1, "y_zp": b.t["cc"].zero_point, "left_shift": 16, "inputs": [
         {"identity": True, "zp": b.t["m1"].zero_point, "mult": 0, "shift": 0},
         {"identity": False, "zp": b.t["ap"].zero_point, "mult": m, "shift": s}]})
     b.tensor("tr", (1, 4, 4, 16), scale=b.t["cc"].scale, zp=b.t["cc"].zero_point)
@@ -164,7 +167,7 @@ def allops(seed: int = 0, rounding: str = "double") -> Program:
     b.tensor("probs", (1, 10), scale=1 / 256, zp=-128)
     b.softmax("softmax", "r1", "probs")
     b.tensor("aux", (1, 8, 4, 4))
-    b.requantize("aux_requant", "mp", "aux")
+    b.requantize("aux_requant", "mp", "aux", ls=0)
     return b.program(["x"], ["probs", "aux"])
 
 
@@ -207,3 +210,22 @@ def convnet(seed: int = 2, rounding: str = "double") -> Program:
 
 
 MODELS = {"allops": allops, "mlp": mlp, "convnet": convnet}
+
+
+def qdq_testmodel(name: str, workdir, n_calib: int = 64, method: str = "minmax"):
+    """edgevio.testmodels' torch model `name` exported, calibrated and quantized to QDQ ONNX
+    with edgevio quantize (fixed seeds); returns the .q.onnx path inside workdir."""
+    from pathlib import Path
+
+    from edgevio import fileio
+    from edgevio import testmodels as torch_models
+    from edgevio.quant.quantize import quantize
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    fp, calib, q = workdir / f"{name}.onnx", workdir / f"{name}.calib.npz", workdir / f"{name}.q.onnx"
+    if not q.is_file():
+        torch_models.export(name, fp)
+        fileio.write_npz(calib, torch_models.calibration(name, n_calib, seed=0))
+        quantize(fp, calib, q, method=method, sqnr=False)
+    return q

@@ -14,6 +14,9 @@
 
 #define EV_MAX_DIMS 8
 
+/* v << left_shift for any sign (the generator proves |v| << left_shift < 2^31). */
+#define EV_LSHIFT(v, ls) ((int64_t)(v) * ((int64_t)1 << (ls)))
+
 /* Constant data in a named section so a linker script can put it in flash (QSPI on an547). */
 #if defined(__GNUC__)
 #define EV_WEIGHTS __attribute__((section(".edgevio_weights"), aligned(16)))
@@ -56,13 +59,13 @@ void ev_add(const ev_add_params *p, const int8_t *a, const int8_t *b, int8_t *y)
 
 typedef struct {
     ev_bcast bc;
-    int32_t a_zp, b_zp, y_zp, y_mult, y_shift, act_min, act_max, rounding;
+    int32_t a_zp, b_zp, y_zp, left_shift, y_mult, y_shift, act_min, act_max, rounding;
 } ev_mul_params;
 
 void ev_mul(const ev_mul_params *p, const int8_t *a, const int8_t *b, int8_t *y);
 
 typedef struct {
-    int32_t count, x_zp, y_zp, mult, shift, rounding;
+    int32_t count, x_zp, y_zp, left_shift, mult, shift, rounding;
 } ev_requantize_params;
 
 void ev_requantize(const ev_requantize_params *p, const int8_t *x, int8_t *y);
@@ -72,7 +75,7 @@ typedef struct {
 } ev_concat_input;
 
 typedef struct {
-    int32_t n_inputs, outer, y_zp, rounding;
+    int32_t n_inputs, outer, y_zp, left_shift, rounding;
     const ev_concat_input *in;
 } ev_concat_params;
 
@@ -88,14 +91,14 @@ void ev_maxpool(const ev_pool_geom *g, const int8_t *x, int8_t *y);
 
 typedef struct {
     ev_pool_geom g;
-    int32_t count_include_pad, x_zp, y_zp, rounding;
+    int32_t count_include_pad, x_zp, y_zp, left_shift, rounding;
 } ev_avgpool_params;
 
 /* mult/shift indexed by the number of taps counted (kh*kw + 1 entries). */
 void ev_avgpool(const ev_avgpool_params *p, const int8_t *x, const int32_t *mult, const int32_t *shift, int8_t *y);
 
 typedef struct {
-    int32_t outer, axis_len, inner, y_zp, y_mult, y_shift, rounding;
+    int32_t outer, axis_len, inner, y_zp, left_shift, y_mult, y_shift, rounding;
 } ev_softmax_params;
 
 void ev_softmax(const ev_softmax_params *p, const int32_t *exp_table, const int8_t *x, int8_t *y);

@@ -54,7 +54,7 @@ void ev_avgpool(const ev_avgpool_params *p, const int8_t *x, const int32_t *mult
                 if (p->count_include_pad) {
                     n = g->kh * g->kw;
                 }
-                y[(c * g->h_out + oh) * g->w_out + ow] = ev_sat8(ev_requant(sum, mult[n], shift[n], p->rounding) + p->y_zp);
+                y[(c * g->h_out + oh) * g->w_out + ow] = ev_sat8(ev_requant(EV_LSHIFT(sum, p->left_shift), mult[n], shift[n], p->rounding) + p->y_zp);
             }
         }
     }

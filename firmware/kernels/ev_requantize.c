@@ -5,7 +5,7 @@ void ev_requantize(const ev_requantize_params *p, const int8_t *x, int8_t *y)
 {
     int32_t i;
     for (i = 0; i < p->count; ++i) {
-        y[i] = ev_sat8(ev_requant((int32_t)x[i] - p->x_zp, p->mult, p->shift, p->rounding) + p->y_zp);
+        y[i] = ev_sat8(ev_requant(EV_LSHIFT((int32_t)x[i] - p->x_zp, p->left_shift), p->mult, p->shift, p->rounding) + p->y_zp);
     }
 }
 
@@ -23,7 +23,7 @@ void ev_concat(const ev_concat_params *p, const int8_t *const *xs, int8_t *y)
                 }
             } else {
                 for (j = 0; j < q->inner; ++j) {
-                    y[j] = ev_sat8(ev_requant((int32_t)src[j] - q->zp, q->mult, q->shift, p->rounding) + p->y_zp);
+                    y[j] = ev_sat8(ev_requant(EV_LSHIFT((int32_t)src[j] - q->zp, p->left_shift), q->mult, q->shift, p->rounding) + p->y_zp);
                 }
             }
             y += q->inner;

@@ -22,7 +22,7 @@ void ev_softmax(const ev_softmax_params *p, const int32_t *exp_table, const int8
                 /* all terms are non-negative, so C's truncating '/' is numpy's floor '//' */
                 const int64_t e = exp_table[mx - xs[j * p->inner]];
                 const int64_t prob = (e * 32768 + s / 2) / s;
-                ys[j * p->inner] = ev_sat8(ev_requant(prob, p->y_mult, p->y_shift, p->rounding) + p->y_zp);
+                ys[j * p->inner] = ev_sat8(ev_requant(EV_LSHIFT(prob, p->left_shift), p->y_mult, p->y_shift, p->rounding) + p->y_zp);
             }
         }
     }
