@@ -27,7 +27,9 @@ class _Graph:
     """A mutable view: node list plus initializer dict, rebuilt into a ModelProto at the end."""
 
     def __init__(self, model: onnx.ModelProto):
-        self.model = model
+        copy = onnx.ModelProto()
+        copy.CopyFrom(model)  # passes edit nodes in place: never touch the caller's model
+        self.model = model = copy
         self.nodes = [n for n in model.graph.node]
         self.inits = initializers(model)
         self.nodes = [n for n in self.nodes if n.op_type != "Constant"]
