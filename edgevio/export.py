@@ -89,7 +89,7 @@ def deploy_form(model):
                         parent._modules[b] = nn.Identity()
             for key, child in list(parent._modules.items()):
                 if isinstance(child, bn_types):
-                    parent._modules[key] = ChannelAffine.from_batchnorm(child, 3 if isinstance(child, nn.BatchNorm1d) else 4)
+                    parent._modules[key] = ChannelAffine.from_batchnorm(child)
     return model
 
 

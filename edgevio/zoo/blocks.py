@@ -104,22 +104,23 @@ class EncoderBlock(nn.Module):
 class ChannelAffine(nn.Module):
     """y = x * scale + shift per channel (axis 1): an eval-mode BatchNorm as plain Mul + Add."""
 
-    def __init__(self, scale: torch.Tensor, shift: torch.Tensor, ndim: int):
+    def __init__(self, scale: torch.Tensor, shift: torch.Tensor):
         super().__init__()
-        shape = (1, -1) + (1,) * (ndim - 2)
-        self.register_buffer("scale", scale.detach().clone().reshape(shape))
-        self.register_buffer("shift", shift.detach().clone().reshape(shape))
+        self.register_buffer("scale", scale.detach().clone().reshape(-1))
+        self.register_buffer("shift", shift.detach().clone().reshape(-1))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return x * self.scale + self.shift
+        # BatchNorm1d sees (B, C) and (B, C, L); broadcast over whatever follows axis 1.
+        shape = (1, -1) + (1,) * (x.dim() - 2)
+        return x * self.scale.reshape(shape) + self.shift.reshape(shape)
 
     @classmethod
-    def from_batchnorm(cls, bn: nn.modules.batchnorm._BatchNorm, ndim: int) -> "ChannelAffine":
+    def from_batchnorm(cls, bn: nn.modules.batchnorm._BatchNorm) -> "ChannelAffine":
         inv = torch.rsqrt(bn.running_var + bn.eps)
         gamma = bn.weight if bn.affine else torch.ones_like(inv)
         beta = bn.bias if bn.affine else torch.zeros_like(inv)
         scale = gamma * inv
-        return cls(scale, beta - bn.running_mean * scale, ndim)
+        return cls(scale, beta - bn.running_mean * scale)
 
 
 class ChannelGate(nn.Module):

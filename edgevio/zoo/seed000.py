@@ -35,7 +35,8 @@ class Seed000VIO(nn.Module):
                  mlp_dims: tuple[int, ...] = PAPER_MLP, pooling: str = "max",
                  positional_encoding: bool = True, dropout: float = 0.2,
                  mlp_dropout: float = 0.3, use_batch_norm: bool = True,
-                 attention: str = "csa", num_heads: int = 2, eps: float = QUAT_EPS):
+                 attention: str = "csa", num_heads: int = 2, eps: float = QUAT_EPS,
+                 residual_pose: bool = False):
         super().__init__()
         if attention not in ("csa", "softmax"):
             raise ValueError(f"attention must be 'csa' or 'softmax', got {attention!r}")
@@ -72,6 +73,25 @@ class Seed000VIO(nn.Module):
             width = h
         layers.append(nn.Linear(width, 7))
         self.head = nn.Sequential(*layers)
+        self.residual_pose = residual_pose
+        if residual_pose:
+            # Constant 1x1 conv that picks the previous-pose channels (the last 7) out of the
+            # scaled window and undoes the input scaler: NPU-legal, unlike a Slice/Gather.
+            w = torch.zeros(7, in_channels, 1)
+            w[torch.arange(7), in_channels - 7 + torch.arange(7), 0] = 1.0
+            self.register_buffer("prev_select_weight", w)
+            self.register_buffer("prev_select_bias", torch.zeros(7))
+
+    def set_input_scaler(self, mean, scale) -> None:
+        """Tell a residual-pose model how its pose channels were standardized."""
+        if not self.residual_pose:
+            return
+        mean = torch.as_tensor(mean, dtype=torch.float32)[-7:]
+        scale = torch.as_tensor(scale, dtype=torch.float32)[-7:]
+        w = torch.zeros_like(self.prev_select_weight)
+        w[torch.arange(7), self.in_channels - 7 + torch.arange(7), 0] = scale
+        self.prev_select_weight.copy_(w)
+        self.prev_select_bias.copy_(mean)
 
     @property
     def input_spec(self) -> list[tuple[str, tuple[int, ...]]]:
@@ -79,10 +99,16 @@ class Seed000VIO(nn.Module):
 
     def forward_raw(self, window: torch.Tensor) -> torch.Tensor:
         """(B, T, C) -> (B, 7) with an unnormalized quaternion: the deployed graph."""
-        x = self.embed(window.transpose(1, 2))
+        xt = window.transpose(1, 2)
+        x = self.embed(xt)
         if self.pos is not None:
             x = x + self.pos
-        return self.head(self.pool(self.blocks(x)))
+        out = self.head(self.pool(self.blocks(x)))
+        if self.residual_pose:
+            # The previous pose is repeated on every row; averaging over T reads it back.
+            prev = nn.functional.conv1d(xt, self.prev_select_weight, self.prev_select_bias)
+            out = out + torch.flatten(nn.functional.avg_pool1d(prev, self.seq_len), 1)
+        return out
 
     def postprocess(self, raw: torch.Tensor) -> torch.Tensor:
         return normalize_pose(raw, self.eps)
@@ -92,5 +118,8 @@ class Seed000VIO(nn.Module):
 
 
 # The MCU variant: same layer types and depth of attention, a narrower head (~21K
-# parameters, ~22 KB int8) so it trains in minutes on two CPU cores.
-MCU_KWARGS = dict(embedding_dim=32, ff_dim=64, mlp_dims=(64, 64, 32), dropout=0.1, mlp_dropout=0.1)
+# parameters, ~22 KB int8) so it trains in minutes on two CPU cores. It predicts the pose
+# as a correction of the previous pose (residual_pose): regressing absolute positions of a
+# 30 m trajectory to centimetres through a ReLU MLP is what the paper's form asks of it.
+MCU_KWARGS = dict(embedding_dim=32, ff_dim=64, mlp_dims=(64, 64, 32), dropout=0.1, mlp_dropout=0.1,
+                  residual_pose=True)

@@ -1,0 +1,74 @@
+"""`edgevio train MODEL --data synthetic|DIR -o ckpt.pt`: train a seed-000 pose model."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+
+
+@click.command("train")
+@click.argument("model")
+@click.option("--data", default="synthetic", show_default=True,
+              help="'synthetic' (generated sequences) or a directory with train.npz [val.npz] "
+                   "holding arrays 'window' (N,50,17) and 'pose' (N,7).")
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint (.pt) to write.")
+@click.option("--epochs", default=20, show_default=True, type=click.IntRange(min=1))
+@click.option("--seed", default=0, show_default=True, type=int, help="Seeds init, data, batch order and noise.")
+@click.option("--resume", is_flag=True, help="Continue from the checkpoint at -o (same data and settings).")
+@click.option("--batch-size", default=128, show_default=True, type=click.IntRange(min=1))
+@click.option("--lr", default=1e-3, show_default=True, type=click.FloatRange(min=0, min_open=True))
+@click.option("--alpha", default=3.0, show_default=True, type=float, help="Position loss weight (eq. 5).")
+@click.option("--beta", default=1.0, show_default=True, type=float, help="Rotation loss weight (eq. 5).")
+@click.option("--noise-pos", default=0.05, show_default=True, type=click.FloatRange(min=0),
+              help="Std (m) of the noise on the previous-position input.")
+@click.option("--noise-angle", default=2.0, show_default=True, type=click.FloatRange(min=0),
+              help="Std (deg) of the noise on the previous-orientation input.")
+@click.option("--num-sequences", default=28, show_default=True, type=click.IntRange(min=1),
+              help="Synthetic training sequences (20 s each).")
+@click.option("--eval-sequences", default=7, show_default=True, type=click.IntRange(min=0),
+              help="Held-out synthetic sequences for validation and the ATE/ARE report (0: skip the report).")
+@click.option("--checkpoint-every", default=200, show_default=True, type=click.IntRange(min=1), help="Steps.")
+@click.option("--max-steps", default=None, type=click.IntRange(min=1), help="Stop after this many steps in total.")
+@click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1), help="torch CPU threads.")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@json_option
+def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, beta, noise_pos, noise_angle,
+            num_sequences, eval_sequences, checkpoint_every, max_steps, threads, quiet, json_path) -> None:
+    """Train zoo MODEL (seed000_*) with seed 000's loss (eq. 5) and previous-pose noise.
+
+    Checkpoints (model name, kwargs, weights, optimizer, scaler, RNG, counters) are written
+    atomically every --checkpoint-every steps and after each epoch; `edgevio export ckpt.pt`
+    exports the trained model. With synthetic data, the auto-regressive model is then
+    scored on held-out sequences against IMU dead reckoning (ATE/ARE RMSE).
+    """
+    from edgevio.train.loop import TrainConfig, train
+
+    cfg = TrainConfig(data=data, epochs=epochs, seed=seed, batch_size=batch_size, lr=lr, alpha=alpha, beta=beta,
+                      noise_pos_m=noise_pos, noise_angle_deg=noise_angle, num_sequences=num_sequences,
+                      val_sequences=max(1, eval_sequences), checkpoint_every=checkpoint_every,
+                      max_steps=max_steps, threads=threads)
+    report = train(model, output, cfg, resume=resume, progress=not quiet)
+    click.echo(f"trained {model}: {report['steps']} steps, {report['epochs_done']} epochs in {report['seconds']} s "
+               f"-> {output}")
+    click.echo(f"  data: {report['data']}")
+    click.echo(f"  validation: loss {report['val_loss']:.4f}, position MSE {report['val_pos_mse']:.5f} m^2, "
+               f"rotation {report['val_rot_rad']:.4f} rad (teacher-forced)")
+    if report["config"]["data"] == "synthetic" and eval_sequences > 0:
+        import numpy as np
+
+        from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
+        from edgevio.train.evaluate import evaluate_pose7
+        from edgevio.train.pose7 import synthetic_heldout
+
+        ckpt = load_checkpoint(output)
+        net = model_from_checkpoint(ckpt, output)
+        held = synthetic_heldout(report["config"]["val_sequences"], report["config"]["seed"], net.seq_len)
+        ev = evaluate_pose7(net, held, np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
+        report["evaluation"] = ev
+        m, d = ev["model"], ev["dead_reckoning"]
+        click.echo(f"  held-out rollout ({len(ev['sequences'])} sequences): model ATE {m['ate_rmse_m']:.3f} m "
+                   f"(aligned {m['ate_rmse_aligned_m']:.3f}), ARE {m['are_rmse_deg']:.2f} deg; "
+                   f"IMU dead reckoning ATE {d['ate_rmse_m']:.3f} m (aligned {d['ate_rmse_aligned_m']:.3f}), "
+                   f"ARE {d['are_rmse_deg']:.2f} deg")
+    emit_json(json_path, report)

@@ -1,0 +1,96 @@
+"""Held-out trajectory accuracy of a seed-000 model: auto-regressive rollout vs dead reckoning.
+
+Rollout: each sequence starts from its true initial pose; every later window gets the
+model's own previous (normalized) output in its pose channels, as on the device. The
+baseline integrates the same noisy IMU samples (edgevio.metrics.dead_reckoning) from the
+same true initial state. Both are scored at the window end times with evo's definitions
+(edgevio.metrics.ape): ATE RMSE (m) and ARE RMSE (deg), unaligned (the start is known),
+and ATE after SE(3) Umeyama alignment.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+
+def rollout(model, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """(N, T, 17) windows in time order per sequence -> (N, 7) fed-back predictions."""
+    import torch
+
+    from edgevio.zoo.postprocess import normalize_pose
+
+    model.eval()
+    preds = np.empty((len(windows), 7), np.float64)
+    seqs = [np.flatnonzero(sequence_ids == s) for s in np.unique(sequence_ids)]
+    steps = max(len(ix) for ix in seqs)
+    prev = {i: windows[ix[0], -1, -7:].astype(np.float64) for i, ix in enumerate(seqs)}
+    m = torch.tensor(mean, dtype=torch.float32)
+    sc = torch.tensor(scale, dtype=torch.float32)
+    with torch.no_grad():
+        for k in range(steps):
+            active = [i for i, ix in enumerate(seqs) if k < len(ix)]
+            rows = np.array([seqs[i][k] for i in active])
+            x = windows[rows].copy()
+            x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
+            out = normalize_pose(model.forward_raw((torch.from_numpy(x) - m) / sc)).numpy().astype(np.float64)
+            preds[rows] = out
+            for j, i in enumerate(active):
+                prev[i] = out[j]
+    return preds
+
+
+def _imu_stream(windows: np.ndarray, stride: int) -> np.ndarray:
+    """Undo the overlapping windowing: the first window whole, then `stride` new rows each."""
+    parts = [windows[0]] + [w[-stride:] for w in windows[1:]]
+    return np.concatenate(parts, axis=0)
+
+
+def dead_reckoning(windows: np.ndarray, stamps: np.ndarray, gt, rate_hz: float) -> np.ndarray:
+    """(N, 7) IMU-integrated poses at the window end times of one sequence."""
+    from edgevio.metrics.dead_reckoning import integrate_imu
+
+    T = windows.shape[1]
+    stride = int(round((stamps[1] - stamps[0]) * rate_hz)) if len(stamps) > 1 else 1
+    rows = _imu_stream(windows, stride)
+    t = stamps[0] - (T - 1) / rate_hz + np.arange(len(rows)) / rate_hz
+    k0 = int(np.argmin(np.abs(gt.timestamps - t[0])))
+    k0 = min(max(k0, 1), len(gt) - 2)
+    v0 = (gt.positions[k0 + 1] - gt.positions[k0 - 1]) / (gt.timestamps[k0 + 1] - gt.timestamps[k0 - 1])
+    traj, _ = integrate_imu(t, rows[:, 4:7], rows[:, 7:10], gt.positions[k0], v0, gt.quats_xyzw[k0])
+    pick = np.searchsorted(t, stamps - 1e-9)
+    return np.concatenate([traj.positions[pick], traj.quats_xyzw[pick]], axis=1)
+
+
+def _scores(ref, est) -> dict[str, float]:
+    from edgevio.metrics.align import align
+    from edgevio.metrics.ape import are_rmse_deg, ate_rmse
+
+    aligned, _ = align(est, ref, "se3")
+    # ARE after a position-only alignment would score the alignment's rotation, not the
+    # estimator's, so only the translation error is reported aligned.
+    return {"ate_rmse_m": ate_rmse(ref, est), "are_rmse_deg": are_rmse_deg(ref, est),
+            "ate_rmse_aligned_m": ate_rmse(ref, aligned)}
+
+
+def evaluate_pose7(model, dataset: dict, mean: np.ndarray, scale: np.ndarray, rate_hz: float = 200.0) -> dict[str, Any]:
+    """Per-sequence and mean ATE/ARE of the rollout and of dead reckoning."""
+    from edgevio.data.windows import windows_to_trajectory
+
+    x, ids, stamps = dataset["inputs"], dataset["sequence_ids"], dataset["timestamps"]
+    preds = rollout(model, x, ids, mean, scale)
+    per_seq = []
+    for s in np.unique(ids):
+        ix = np.flatnonzero(ids == s)
+        ref = windows_to_trajectory(stamps[ix], dataset["targets"][ix])
+        est = windows_to_trajectory(stamps[ix], preds[ix])
+        dr = windows_to_trajectory(stamps[ix], dead_reckoning(x[ix], stamps[ix], dataset["gt_trajectories"][s], rate_hz))
+        per_seq.append({"sequence": int(s), "shape": dataset["shapes"][s], "duration_s": float(stamps[ix][-1] - stamps[ix][0]),
+                        "model": _scores(ref, est), "dead_reckoning": _scores(ref, dr)})
+
+    def mean_of(who: str) -> dict[str, float]:
+        keys = per_seq[0][who].keys()
+        return {k: float(np.mean([p[who][k] for p in per_seq])) for k in keys}
+
+    return {"sequences": per_seq, "model": mean_of("model"), "dead_reckoning": mean_of("dead_reckoning")}

@@ -1,0 +1,163 @@
+"""The training loop: epochs of shuffled mini-batches, periodic atomic checkpoints, resume.
+
+Everything random is derived from the run seed: model init (zoo init_seed), the batch order
+of epoch e (a generator seeded with (seed, e)), the previous-pose noise of each batch and,
+through the saved torch RNG state, dropout. A resumed run therefore continues the same
+sequence of batches from the checkpoint's (epoch, batch) position.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edgevio.errors import UserError
+from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
+
+
+@dataclass
+class TrainConfig:
+    data: str = "synthetic"
+    epochs: int = 30
+    seed: int = 0
+    batch_size: int = 128          # seed 000 Table V
+    lr: float = 5e-4               # Table V (Adam)
+    weight_decay: float = 1e-5     # Table V
+    alpha: float = 3.0             # eq. 5 weights, from Table V's tested ranges: position MSE in
+    beta: float = 1.0              # m^2 is tiny next to the angle in rad, so alpha at its maximum
+    noise_pos_m: float = 0.01      # previous-pose noise (Table V tested 0.01 / 0.05 / 0.1 m)
+    noise_angle_deg: float = 0.5   # and 0.5 / 2 / 4 / 6 deg
+    num_sequences: int = 28        # synthetic training sequences (20 s each, 4 of each shape)
+    val_sequences: int = 7
+    checkpoint_every: int = 200    # steps
+    max_steps: int | None = None   # stop early (smoke runs, tests)
+    threads: int = 2
+    extra: dict[str, Any] = field(default_factory=dict)
+
+
+def _epoch_order(seed: int, epoch: int, n: int):
+    import torch
+
+    g = torch.Generator().manual_seed(int(np.random.default_rng([seed, epoch]).integers(2**62)))
+    return torch.randperm(n, generator=g)
+
+
+def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool = False,
+          progress: bool = True) -> dict[str, Any]:
+    """Train zoo model `model_name` (task pose7) and write checkpoints to `output`."""
+    import torch
+
+    from edgevio import zoo
+    from edgevio.data.windows import StandardScaler
+    from edgevio.train.losses import seed000_loss
+    from edgevio.train.noise import perturb_windows
+    from edgevio.train.pose7 import load_pose_windows
+
+    output = Path(output)
+    e = zoo.entry(model_name)
+    if e.task != "pose7":
+        raise UserError(f"edgevio train supports the seed-000 pose models (task pose7); "
+                        f"{model_name} has no training task here.")
+    torch.set_num_threads(config.threads)
+    state: dict[str, Any] = {"epoch": 0, "batch": 0, "step": 0, "history": []}
+    ckpt = None
+    if resume:
+        if not output.is_file():
+            raise UserError(f"--resume given but checkpoint {output} does not exist.")
+        ckpt = load_checkpoint(output)
+        if ckpt["model"] != model_name:
+            raise UserError(f"checkpoint {output} holds {ckpt['model']}, not {model_name}.")
+        saved = TrainConfig(**ckpt["config"])
+        # Data and optimisation settings come from the checkpoint; only the horizon moves.
+        saved.epochs, saved.max_steps, saved.threads = config.epochs, config.max_steps, config.threads
+        config = saved
+        state = {k: ckpt[k] for k in ("epoch", "batch", "step", "history")}
+        model = model_from_checkpoint(ckpt, output)
+    else:
+        model = zoo.get(model_name, init_seed=config.seed)
+    seq_len = model.seq_len
+    data = load_pose_windows(config.data, config.seed, seq_len, config.num_sequences, config.val_sequences)
+    if ckpt is not None:
+        scaler = StandardScaler(np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
+    else:
+        scaler = StandardScaler().fit(data.train_x)
+    model.set_input_scaler(scaler.mean, scaler.scale)
+    mean = torch.tensor(scaler.mean, dtype=torch.float32)
+    scale = torch.tensor(scaler.scale, dtype=torch.float32)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    if ckpt is not None:
+        opt.load_state_dict(ckpt["optimizer"])
+        torch.set_rng_state(ckpt["torch_rng"])
+    else:
+        torch.manual_seed(config.seed)
+
+    train_x, train_y = torch.from_numpy(data.train_x), torch.from_numpy(data.train_y)
+    val_x = (torch.from_numpy(data.val_x) - mean) / scale
+    val_y = torch.from_numpy(data.val_y)
+    n = len(train_x)
+    per_epoch = math.ceil(n / config.batch_size)
+    total = config.epochs * per_epoch
+    if config.max_steps is not None:
+        total = min(total, config.max_steps)
+
+    def save() -> None:
+        save_checkpoint(output, {
+            "model": model_name, "kwargs": dict(e.kwargs), "state_dict": model.state_dict(),
+            "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
+            "scaler": {"mean": [float(v) for v in scaler.mean], "scale": [float(v) for v in scaler.scale]},
+            "config": asdict(config), "data": data.description, **state})
+
+    def val_loss() -> tuple[float, dict]:
+        model.eval()
+        with torch.no_grad():
+            loss, parts = seed000_loss(model.forward_raw(val_x), val_y, config.alpha, config.beta)
+        model.train()
+        return float(loss), parts
+
+    from tqdm import tqdm
+
+    bar = tqdm(total=total, initial=min(state["step"], total), disable=not progress, unit="step",
+               desc=f"train {model_name}", dynamic_ncols=True)
+    t0 = time.time()
+    model.train()
+    last_loss = float("nan")
+    while state["step"] < total and state["epoch"] < config.epochs:
+        order = _epoch_order(config.seed, state["epoch"], n)
+        epoch_losses = []
+        while state["batch"] < per_epoch and state["step"] < total:
+            idx = order[state["batch"] * config.batch_size:(state["batch"] + 1) * config.batch_size]
+            g = torch.Generator().manual_seed(config.seed * 1_000_003 + state["step"])
+            x = perturb_windows(train_x[idx], config.noise_pos_m, config.noise_angle_deg, g)
+            x = (x - mean) / scale
+            loss, _ = seed000_loss(model.forward_raw(x), train_y[idx], config.alpha, config.beta)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            last_loss = float(loss.detach())
+            epoch_losses.append(last_loss)
+            state["batch"] += 1
+            state["step"] += 1
+            bar.update(1)
+            bar.set_postfix(epoch=state["epoch"], loss=f"{last_loss:.4f}")
+            if state["step"] % config.checkpoint_every == 0:
+                save()
+        if state["batch"] >= per_epoch:
+            vl, parts = val_loss()
+            state["history"].append({"epoch": state["epoch"], "step": state["step"],
+                                     "train_loss": float(np.mean(epoch_losses)) if epoch_losses else None,
+                                     "val_loss": vl, "val_pos_mse": parts["pos"], "val_rot_rad": parts["rot"]})
+            state["epoch"] += 1
+            state["batch"] = 0
+            save()
+    bar.close()
+    save()
+    vl, parts = val_loss()
+    return {"model": model_name, "output": str(output), "data": data.description, "steps": state["step"],
+            "epochs_done": state["epoch"], "seconds": round(time.time() - t0, 1), "last_batch_loss": last_loss,
+            "val_loss": vl, "val_pos_mse": parts["pos"], "val_rot_rad": parts["rot"],
+            "history": state["history"], "config": asdict(config)}

@@ -1,0 +1,168 @@
+"""The model zoo: every model builds and runs, the seed papers' sizes are reproduced."""
+
+import pytest
+import torch
+
+from edgevio import zoo
+from edgevio.errors import UserError
+from edgevio.zoo.backbones import MobileNetV3, ResNet18
+from edgevio.zoo.blocks import ConvSelfAttention
+
+# Paper-size image models take seconds to allocate and run: kept for the slow suite.
+BIG = {"seed001_vsvio", "seed003_resnet18", "seed003_mobilenetv3", "seed003_mobilenetv3_large"}
+SMALL = [n for n in zoo.names() if n not in BIG]
+
+EXPECTED_OUTPUTS = {  # output shapes at batch 1
+    "seed000": [(1, 7)], "seed001": [(1, 6), None, (1, 1)], "seed002_io": [(1, 6)],
+    "seed002_vio": [(1, 6)], "seed002_vo": [(1, 4, 6)], "seed003": [(1, 1), (1, 1)], "seed004": [(1, 7)],
+}
+
+
+def _expected(name):
+    for prefix in sorted(EXPECTED_OUTPUTS, key=len, reverse=True):
+        if name.startswith(prefix):
+            return EXPECTED_OUTPUTS[prefix]
+    raise KeyError(name)
+
+
+def _forward(name):
+    model = zoo.get(name).eval()
+    inputs = [torch.randn(shape) for _, shape in model.input_spec]
+    with torch.no_grad():
+        out = model(*inputs)
+    return model, out if isinstance(out, tuple) else (out,)
+
+
+def _check_forward(name):
+    model, outs = _forward(name)
+    assert len(outs) == len(model.output_names)
+    for o, shape in zip(outs, _expected(name)):
+        if shape is not None:
+            assert tuple(o.shape) == shape
+        assert torch.isfinite(o).all()
+    return model, outs
+
+
+@pytest.mark.parametrize("name", SMALL)
+def test_small_models_build_and_run(name):
+    _check_forward(name)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", sorted(BIG))
+def test_paper_size_models_build_and_run(name):
+    _check_forward(name)
+
+
+@pytest.mark.parametrize("name", zoo.names())
+def test_describe_reports_sizes_and_io(name):
+    d = zoo.describe(name)
+    assert d["params"] > 0 and d["float_bytes"] >= 4 * d["params"]
+    assert 0 < d["int8_bytes"] < d["float_bytes"]
+    assert [i["name"] for i in d["inputs"]] == list(zoo.entry(name).builder.input_names)
+    assert all(i["shape"][0] in (1, 2) for i in d["inputs"])  # batch 1 (GRU hidden is layers-first)
+
+
+def test_seed000_reproduces_the_papers_memory_figures():
+    d = zoo.describe("seed000_csa")
+    # Table IV: ~468 KiB of float32 weights, 120.61 KiB of int8 weights.
+    assert d["float_bytes"] / 1024 == pytest.approx(468, rel=1e-3)
+    assert d["int8_bytes"] / 1024 == pytest.approx(120.61, rel=5e-3)
+    # section 7 of REFERENCE.md: the MLP head alone is 102,919 parameters
+    head = sum(p.numel() for p in zoo.get("seed000_csa").head.parameters())
+    assert head == 102_919
+
+
+def test_seed001_reproduces_table1_parameter_count():
+    assert zoo.describe("seed001_vsvio")["params"] == 44_728_732
+
+
+@pytest.mark.parametrize("factory,count", [
+    (lambda: MobileNetV3("small", num_classes=1000), 2_542_856),
+    (lambda: MobileNetV3("large", num_classes=1000), 5_483_032),
+    (lambda: ResNet18(num_classes=1000), 11_689_512),
+])
+def test_backbones_match_the_published_architectures(factory, count):
+    with torch.device("meta"):
+        m = factory()
+    assert sum(p.numel() for p in m.parameters()) == count
+
+
+def test_seed000_output_quaternion_is_unit_and_raw_is_not():
+    model = zoo.get("seed000_csa_mcu").eval()
+    x = torch.randn(4, 50, 17)
+    with torch.no_grad():
+        raw, pose = model.forward_raw(x), model(x)
+    assert torch.allclose(pose[:, :3], raw[:, :3])
+    assert torch.allclose(pose[:, 3:].norm(dim=-1), torch.ones(4), atol=1e-5)
+    assert not torch.allclose(raw[:, 3:].norm(dim=-1), torch.ones(4), atol=1e-3)
+
+
+def test_csa_mixes_the_whole_window():
+    """A change at the first time step reaches the last one: attention, not just the dw conv."""
+    torch.manual_seed(0)
+    csa = ConvSelfAttention(dim=8, seq_len=20, kernel_size=5).eval()
+    x = torch.randn(1, 8, 20)
+    y = x.clone()
+    y[:, :, 0] += 1.0
+    with torch.no_grad():
+        d = (csa(x) - csa(y)).abs()
+    assert d[:, :, -1].max() > 1e-4
+    # the depthwise conv alone has a 2-sample reach
+    with torch.no_grad():
+        assert (csa.value(x) - csa.value(y))[:, :, 3:].abs().max() == 0
+
+
+def test_residual_pose_reads_back_the_previous_pose():
+    model = zoo.get("seed000_csa_mcu").eval()
+    for p in model.head[-1].parameters():
+        torch.nn.init.zeros_(p)  # head outputs 0: the model returns the previous pose
+    mean, scale = torch.randn(17), torch.rand(17) + 0.5
+    model.set_input_scaler(mean, scale)
+    prev = torch.tensor([1.0, -2.0, 0.5, 0.0, 0.0, 0.6, 0.8])
+    x = torch.randn(1, 50, 17)
+    x[:, :, -7:] = prev
+    with torch.no_grad():
+        out = model.forward_raw((x - mean) / scale)
+    assert torch.allclose(out[0], prev, atol=1e-5)
+
+
+def test_seed001_decision_skips_the_visual_encoder():
+    model = zoo.get("seed001_vsvio_mcu").eval()
+    imu, hidden = torch.randn(1, 11, 6), torch.zeros(2, 1, 64)
+    last = model.policy.net[-1]
+    with torch.no_grad():
+        last.weight.zero_()
+        last.bias.copy_(torch.tensor([-5.0, 5.0]))  # always "skip vision"
+        a = model(torch.randn(1, 6, 64, 128), imu, hidden)
+        b = model(torch.randn(1, 6, 64, 128), imu, hidden)
+        assert a[2].item() == 0.0 and torch.equal(a[0], b[0])
+        last.bias.copy_(torch.tensor([5.0, -5.0]))  # always "use vision"
+        c = model(torch.randn(1, 6, 64, 128), imu, hidden)
+        d = model(torch.randn(1, 6, 64, 128), imu, hidden)
+        assert c[2].item() == 1.0 and not torch.equal(c[0], d[0])
+
+
+def test_seed001_training_decisions_are_hard_and_differentiable():
+    torch.manual_seed(0)
+    model = zoo.get("seed001_vsvio_mcu").train()
+    poses, decisions, logits = model.forward_sequence(torch.randn(2, 3, 6, 64, 128), torch.randn(2, 3, 11, 6))
+    assert poses.shape == (2, 3, 6) and decisions.shape == (2, 3) and logits.shape == (2, 3, 2)
+    assert torch.all(decisions[:, 0] == 1)  # first frame always uses vision
+    assert set(decisions.flatten().tolist()) <= {0.0, 1.0}
+    decisions[:, 1:].sum().backward()  # straight-through Gumbel: the policy gets a gradient
+    assert model.policy.net[0].weight.grad.abs().sum() > 0
+
+
+def test_zoo_models_are_reproducible_and_seedable():
+    a, b = zoo.get("seed000_csa_mcu"), zoo.get("seed000_csa_mcu")
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    c = zoo.get("seed000_csa_mcu", init_seed=1)
+    assert not torch.equal(a.embed.weight, c.embed.weight)
+
+
+def test_unknown_model_is_a_user_error_with_a_suggestion():
+    with pytest.raises(UserError, match="did you mean seed000_csa"):
+        zoo.get("seed000_csaa")
+    with pytest.raises(UserError, match="does not accept"):
+        zoo.get("seed000_csa", no_such_option=1)
