@@ -26,6 +26,8 @@ from edgevio.commands._common import emit_json, json_option
               help="Std (deg) of the noise on the previous-orientation input.")
 @click.option("--num-sequences", default=28, show_default=True, type=click.IntRange(min=1),
               help="Synthetic training sequences (20 s each).")
+@click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=1.0),
+              help="Length (s) of each synthetic sequence.")
 @click.option("--eval-sequences", default=7, show_default=True, type=click.IntRange(min=0),
               help="Held-out synthetic sequences for validation and the ATE/ARE report (0: skip the report).")
 @click.option("--checkpoint-every", default=200, show_default=True, type=click.IntRange(min=1), help="Steps.")
@@ -34,7 +36,7 @@ from edgevio.commands._common import emit_json, json_option
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @json_option
 def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, beta, noise_pos, noise_angle,
-            num_sequences, eval_sequences, checkpoint_every, max_steps, threads, quiet, json_path) -> None:
+            num_sequences, duration, eval_sequences, checkpoint_every, max_steps, threads, quiet, json_path) -> None:
     """Train zoo MODEL (seed000_*) with seed 000's loss (eq. 5) and previous-pose noise.
 
     Checkpoints (model name, kwargs, weights, optimizer, scaler, RNG, counters) are written
@@ -45,7 +47,7 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, be
     from edgevio.train.loop import TrainConfig, train
 
     cfg = TrainConfig(data=data, epochs=epochs, seed=seed, batch_size=batch_size, lr=lr, alpha=alpha, beta=beta,
-                      noise_pos_m=noise_pos, noise_angle_deg=noise_angle, num_sequences=num_sequences,
+                      noise_pos_m=noise_pos, noise_angle_deg=noise_angle, num_sequences=num_sequences, duration_s=duration,
                       val_sequences=max(1, eval_sequences), checkpoint_every=checkpoint_every,
                       max_steps=max_steps, threads=threads)
     report = train(model, output, cfg, resume=resume, progress=not quiet)
@@ -55,6 +57,7 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, be
     click.echo(f"  validation: loss {report['val_loss']:.4f}, position MSE {report['val_pos_mse']:.5f} m^2, "
                f"rotation {report['val_rot_rad']:.4f} rad (teacher-forced)")
     if report["config"]["data"] == "synthetic" and eval_sequences > 0:
+        # The same held-out sequences as validation, now rolled out auto-regressively.
         import numpy as np
 
         from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
@@ -63,7 +66,8 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, be
 
         ckpt = load_checkpoint(output)
         net = model_from_checkpoint(ckpt, output)
-        held = synthetic_heldout(report["config"]["val_sequences"], report["config"]["seed"], net.seq_len)
+        cfg_used = report["config"]
+        held = synthetic_heldout(cfg_used["val_sequences"], cfg_used["seed"], net.seq_len, cfg_used["duration_s"])
         ev = evaluate_pose7(net, held, np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
         report["evaluation"] = ev
         m, d = ev["model"], ev["dead_reckoning"]

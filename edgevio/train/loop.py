@@ -34,6 +34,7 @@ class TrainConfig:
     noise_angle_deg: float = 0.5   # and 0.5 / 2 / 4 / 6 deg
     num_sequences: int = 28        # synthetic training sequences (20 s each, 4 of each shape)
     val_sequences: int = 7
+    duration_s: float = 20.0       # length of each synthetic sequence
     checkpoint_every: int = 200    # steps
     max_steps: int | None = None   # stop early (smoke runs, tests)
     threads: int = 2
@@ -72,7 +73,8 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
         ckpt = load_checkpoint(output)
         if ckpt["model"] != model_name:
             raise UserError(f"checkpoint {output} holds {ckpt['model']}, not {model_name}.")
-        saved = TrainConfig(**ckpt["config"])
+        known = {f for f in TrainConfig.__dataclass_fields__}
+        saved = TrainConfig(**{k: v for k, v in dict(ckpt.get("config", {})).items() if k in known})
         # Data and optimisation settings come from the checkpoint; only the horizon moves.
         saved.epochs, saved.max_steps, saved.threads = config.epochs, config.max_steps, config.threads
         config = saved
@@ -81,7 +83,8 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
     else:
         model = zoo.get(model_name, init_seed=config.seed)
     seq_len = model.seq_len
-    data = load_pose_windows(config.data, config.seed, seq_len, config.num_sequences, config.val_sequences)
+    data = load_pose_windows(config.data, config.seed, seq_len, config.num_sequences, config.val_sequences,
+                             config.duration_s)
     if ckpt is not None:
         scaler = StandardScaler(np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
     else:

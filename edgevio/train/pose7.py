@@ -28,18 +28,19 @@ class PoseWindows:
     description: str
 
 
-def synthetic_heldout(num_sequences: int, seed: int, T: int) -> dict:
+def synthetic_heldout(num_sequences: int, seed: int, T: int, duration_s: float = 20.0) -> dict:
     from edgevio.data.windows import seed000_dataset
 
-    return seed000_dataset(num_sequences, seed + HELDOUT_SEED_OFFSET, T=T)
+    return seed000_dataset(num_sequences, seed + HELDOUT_SEED_OFFSET, duration_s=duration_s, T=T)
 
 
-def load_pose_windows(source: str, seed: int, T: int, num_sequences: int, val_sequences: int) -> PoseWindows:
+def load_pose_windows(source: str, seed: int, T: int, num_sequences: int, val_sequences: int,
+                      duration_s: float = 20.0) -> PoseWindows:
     if source == "synthetic":
         from edgevio.data.windows import seed000_dataset
 
-        tr = seed000_dataset(num_sequences, seed, T=T)
-        va = synthetic_heldout(val_sequences, seed, T)
+        tr = seed000_dataset(num_sequences, seed, duration_s=duration_s, T=T)
+        va = synthetic_heldout(val_sequences, seed, T, duration_s)
         return PoseWindows(tr["inputs"], tr["targets"], va["inputs"], va["targets"],
                            f"synthetic: {num_sequences} train / {val_sequences} held-out sequences (seed {seed})")
     root = Path(source)
