@@ -34,13 +34,17 @@ class _B:
     def add_step(self, op, name, inputs, output, params=None, consts=None):
         self.steps.append(Step(op, name, list(inputs), [output], params or {}, consts or {}, source=f"/{name}"))
 
+    def _gain(self, n: int, fan_in: int) -> np.ndarray:
+        """Real multipliers mapping a typical accumulator (|w| ~ 73, |x - zp| ~ 45) to ~40 LSB,
+        so outputs use the int8 range without saturating most of the time."""
+        return self.rng.uniform(0.5, 1.5, size=n) * 40.0 / (73.0 * 45.0 * math.sqrt(fan_in))
+
     def conv(self, name, x, y, co, k, stride, pad, groups=1, dil=1, relu=False):
         xt, yt = self.t[x], self.t[y]
         ci = xt.shape[1]
         w = self.rng.integers(-127, 128, size=(co, ci // groups, k, k), dtype=np.int8)
         bias = self.rng.integers(-5000, 5000, size=co).astype(np.int32)
-        wscale = self.rng.uniform(0.002, 0.02, size=co)
-        m, s = quantize_multipliers(xt.scale * wscale / yt.scale)
+        m, s = quantize_multipliers(self._gain(co, (ci // groups) * k * k))
         for role, arr in (("weight", w), ("bias", bias), ("multiplier", m), ("shift", s)):
             self.consts[f"{name}.{role}"] = arr
         self.add_step("conv", name, [x], y, {
@@ -54,7 +58,7 @@ class _B:
         k, n = xt.shape[-1], yt.shape[-1]
         w = self.rng.integers(-127, 128, size=(n, k), dtype=np.int8)
         bias = self.rng.integers(-20000, 20000, size=n).astype(np.int32)
-        m, s = quantize_multipliers(xt.scale * self.rng.uniform(0.001, 0.01, size=n) / yt.scale)
+        m, s = quantize_multipliers(self._gain(n, k))
         for role, arr in (("weight", w), ("bias", bias), ("multiplier", m), ("shift", s)):
             self.consts[f"{name}.{role}"] = arr
         self.add_step("fc", name, [x], y, {"x_zp": xt.zero_point, "y_zp": yt.zero_point, "act_min": -128, "act_max": 127},

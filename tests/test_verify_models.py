@@ -1,0 +1,82 @@
+"""End to end on models exported from torch: quantize (edgevio quantize), lower, compile,
+make, run; every output byte equals the reference interpreter's over >= 100 vectors, on the
+host (and ASan/UBSan) and on the Cortex-M55 in QEMU; arena within 1.10x of the bound."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from edgevio import fileio
+from edgevio import testmodels as torch_models
+from edgevio.codegen import testmodels
+from edgevio.commands.compile import compile_model
+from edgevio.verify import verify_build
+
+
+@pytest.fixture(scope="module")
+def builds(tmp_path_factory):
+    root = tmp_path_factory.mktemp("e2e")
+    out = {}
+    for name in torch_models.NAMES:
+        q = testmodels.qdq_testmodel(name, root / "models")
+        out[name] = compile_model(q, "cortex-m55", root / name, n_vectors=100, seed=1)["out"]
+    return out
+
+
+@pytest.mark.parametrize("name", torch_models.NAMES)
+def test_host_bit_exact(builds, name):
+    r = verify_build(builds[name], sim="host")
+    assert r["vectors"] == 100 and r["bytes_compared"] > 0
+    assert r["bytes_differing"] == 0, r["first_mismatch"]
+    mem = r["memory"]
+    assert mem["liveness_lower_bound"] <= mem["arena_bytes"] <= 1.10 * mem["liveness_lower_bound"]
+
+
+@pytest.mark.parametrize("name", ["conv1d", "gated_temporal", "depthwise_pools"])
+def test_host_sanitizers(builds, name):
+    r = verify_build(builds[name], sim="host", sanitize=True)
+    assert r["bytes_differing"] == 0
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("name", torch_models.NAMES)
+def test_qemu_bit_exact(builds, name):
+    r = verify_build(builds[name], sim="qemu")
+    assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
+    assert r["timing"]["instructions_per_inference"] > 1000
+
+
+def test_calibration_format_inputs(builds, tmp_path):
+    """--inputs X.npz in the calibration format (float, model input names) is quantized first."""
+    name = "concat_scales"
+    fileio.write_npz(tmp_path / "x.npz", torch_models.calibration(name, 101, seed=9))
+    r = verify_build(builds[name], inputs_path=tmp_path / "x.npz")
+    assert r["vectors"] == 101 and r["bytes_differing"] == 0
+    with pytest.raises(Exception, match="expected the model inputs"):
+        np.savez(tmp_path / "bad.npz", nope=np.zeros((2, 3), np.float32))
+        verify_build(builds[name], inputs_path=tmp_path / "bad.npz")
+
+
+@pytest.mark.slow
+def test_held_out_zoo_model(tmp_path):
+    """seed000_csa_mcu (the CSA VIO model of the zoo, not a test model): same contract."""
+    from edgevio import export
+    from edgevio.quant.quantize import quantize
+
+    name = "seed000_csa_mcu"
+    export.export(name, tmp_path / "m.onnx")
+    feeds = export.example_inputs(export.load(name).model)
+    rng = np.random.default_rng(0)
+    fileio.write_npz(tmp_path / "c.npz", {k: rng.standard_normal((32,) + v.shape[1:]).astype(np.float32)
+                                          for k, v in feeds.items()})
+    quantize(tmp_path / "m.onnx", tmp_path / "c.npz", tmp_path / "m.q.onnx", method="minmax", sqnr=False)
+    compile_model(tmp_path / "m.q.onnx", "cortex-m55", tmp_path / "b", n_vectors=100)
+    r = verify_build(tmp_path / "b", sim="host")
+    assert r["bytes_differing"] == 0 and r["vectors"] == 100
+    mem = r["memory"]
+    assert mem["arena_bytes"] <= 1.10 * mem["liveness_lower_bound"]
+    import shutil
+    if shutil.which("qemu-system-arm") and shutil.which("arm-none-eabi-gcc"):
+        assert verify_build(tmp_path / "b", sim="qemu")["bytes_differing"] == 0
