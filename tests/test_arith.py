@@ -119,3 +119,33 @@ def test_vectorized_per_channel_broadcast():
     got = multiply_by_quantized_multiplier(x, ms[None, :, None], ss[None, :, None], "double")
     for idx in np.ndindex(x.shape):
         assert got[idx] == mbqm_ref(int(x[idx]), int(ms[idx[1]]), int(ss[idx[1]]), "double")
+
+
+from edgevio.refint.arith import FLOAT_EXACT_BOUND, float_path_ok, requant_float  # noqa: E402
+
+
+@settings(max_examples=500, deadline=None)
+@given(v=st.integers(-(1 << 21) + 1, (1 << 21) - 1), m=st.integers(1 << 30, INT32_MAX), shift=st.integers(-31, 0),
+       ls=st.integers(0, 9), rounding=st.sampled_from(["double", "single"]))
+def test_float_path_equals_integer_path(v, m, shift, ls, rounding):
+    if abs(v) << ls > INT32_MAX:
+        return
+    want = int(multiply_by_quantized_multiplier(np.int64(v) << ls, m, shift, rounding))
+    got = requant_float(np.array([float(v)]), m, shift, rounding, ls)[0]
+    assert got == want
+
+
+@pytest.mark.parametrize("rounding", ["double", "single"])
+def test_float_path_on_ties_and_edges(rounding):
+    # exact ties at every power of two, both signs, around the bound
+    vs = []
+    for e in range(0, 21):
+        for base in (1 << e, (1 << e) - 1, (1 << e) + 1, 3 << max(e - 1, 0)):
+            vs += [base, -base]
+    vs = np.array([v for v in vs if abs(v) < FLOAT_EXACT_BOUND], dtype=np.int64)
+    for m, shift in [(1 << 30, 0), (1 << 30, -1), (1 << 30, -7), (3 << 29, -3), (INT32_MAX, -20), ((1 << 30) + 1, -31)]:
+        want = multiply_by_quantized_multiplier(vs, m, shift, rounding)
+        got = requant_float(vs.astype(np.float64), m, shift, rounding)
+        assert np.array_equal(got.astype(np.int64), want), (m, shift)
+    assert float_path_ok(vs.astype(np.float64), -3, rounding)
+    assert not float_path_ok(np.array([FLOAT_EXACT_BOUND]), -3, rounding)

@@ -98,15 +98,61 @@ def multiply_by_quantized_multiplier(x, multiplier, shift, rounding: str = "doub
     x = np.asarray(x, dtype=np.int64)
     m = np.asarray(multiplier, dtype=np.int64)
     s = np.asarray(shift, dtype=np.int64)
+    # Saturation can only bite when some shift is positive (a multiplier >= 1): skip it otherwise.
+    any_left = bool(np.any(s > 0))
     if rounding == "double":
         left = np.maximum(s, 0)
         right = np.maximum(-s, 0)
-        return rounding_divide_by_pot(srdhm(sat32(x << left), m), right)
+        shifted = sat32(x << left) if any_left else x
+        return rounding_divide_by_pot(srdhm(shifted, m), right)
     if rounding == "single":
         total = 31 - s
-        return sat32((x * m + (np.int64(1) << (total - 1))) >> total)
+        res = (x * m + (np.int64(1) << (total - 1))) >> total
+        return sat32(res) if any_left else res
     raise ValueError(f"unknown rounding mode {rounding!r} (expected one of {ROUNDING_MODES})")
 
 
 def saturate_int8(x) -> np.ndarray:
     return np.clip(x, -128, 127).astype(np.int8)
+
+
+# ---- the same arithmetic on float64 carriers, for the interpreter's hot loops -------------
+# Exact by construction, not approximately: with |v| < 2^21 and M < 2^31 every product v * M
+# is an integer below 2^52, so it and its power-of-two scalings are exact in float64, and
+# floor/ceil of (u +- 0.5) reproduce the integer roundings (see tests/test_arith.py, which
+# checks the two paths agree on the whole domain's edges and random samples).
+FLOAT_EXACT_BOUND = float(1 << 21)
+
+
+def _round_half_up(u: np.ndarray) -> np.ndarray:
+    return np.floor(u + 0.5)
+
+
+def _round_half_away(u: np.ndarray) -> np.ndarray:
+    return np.where(u >= 0, np.floor(u + 0.5), np.ceil(u - 0.5))
+
+
+def float_path_ok(v: np.ndarray, shift, rounding: str) -> bool:
+    """True when requant_float gives exactly multiply_by_quantized_multiplier's result."""
+    if rounding == "double" and np.any(np.asarray(shift) > 0):
+        return False  # x << shift would need TFLite's int32 saturation
+    return v.size == 0 or float(np.max(np.abs(v))) < FLOAT_EXACT_BOUND
+
+
+def requant_float(v: np.ndarray, multiplier, shift, rounding: str, left_shift: int = 0) -> np.ndarray:
+    """multiply_by_quantized_multiplier(v << left_shift, M, shift) on float64 integer values.
+
+    Precondition: float_path_ok(v, shift, rounding). The result is float64, integer valued;
+    callers clamp to int8 next, so int32 saturation of a large single-rounding result
+    cannot change the final value.
+    """
+    m = np.asarray(multiplier, dtype=np.float64)
+    s = np.asarray(shift, dtype=np.int64)
+    if rounding == "single":
+        # (x * M + 2^(30 - shift)) >> (31 - shift), with x = v * 2^left_shift
+        return _round_half_up(v * (m * np.exp2((left_shift + s - 31).astype(np.float64))))
+    # double: SRDHM rounds ab / 2^31 half up for ab >= 0 and half toward zero below 0 ...
+    u = v * (m * np.exp2(float(left_shift - 31)))
+    r = np.where(u >= 0, np.floor(u + 0.5), -np.ceil(-u - 0.5))
+    # ... then RoundingDivideByPOT(r, -shift) rounds half away from zero
+    return _round_half_away(r * np.exp2((-np.maximum(-s, 0)).astype(np.float64)))

@@ -6,7 +6,11 @@ no step moves it, all samples run at once (vectorized); otherwise sample by samp
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
+from threadpoolctl import threadpool_limits
 
 from edgevio.errors import UserError
 from edgevio.lower.program import Program, Step
@@ -105,15 +109,39 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
     return counts.pop()
 
 
-def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = False) -> dict[str, np.ndarray]:
-    """Execute `prog` on int8 inputs (samples first). Returns the outputs, or every tensor."""
+def _split(n: int, threads: int | None) -> list[tuple[int, int]]:
+    threads = min(threads or os.cpu_count() or 1, 8)
+    if n < 64 or threads < 2:
+        return [(0, n)]
+    bounds = np.linspace(0, n, threads + 1).astype(int)
+    return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
+
+
+def _run_batch(prog: Program, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
+    env = _const_env(prog)
+    env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
+    _execute(prog, env, stop - start)
+    return {k: env[k] for k in names}
+
+
+def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = False,
+                threads: int | None = None) -> dict[str, np.ndarray]:
+    """Execute `prog` on int8 inputs (samples first). Returns the outputs, or every tensor.
+
+    Large batches are split over `threads` worker threads (default: the CPU count)."""
     n = check_inputs(prog, inputs)
     if is_batch_vectorizable(prog):
-        env = _const_env(prog)
-        env.update({k: np.asarray(inputs[k]) for k in prog.inputs})
-        _execute(prog, env, n)
         names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
-        return {k: env[k] for k in names}
+        chunks = _split(n, threads)
+        # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
+        # several times slower than one thread (measured), and fight the chunk threads.
+        with threadpool_limits(1, user_api="blas"):
+            if len(chunks) == 1:
+                return _run_batch(prog, inputs, names, 0, n)
+            # numpy releases the GIL inside its kernels: sample chunks run in parallel threads
+            with ThreadPoolExecutor(len(chunks)) as pool:
+                parts = list(pool.map(lambda c: _run_batch(prog, inputs, names, *c), chunks))
+        return {k: np.concatenate([p[k] for p in parts]) for k in names}
     per_sample: list[dict[str, np.ndarray]] = []
     for i in range(n):
         env = _const_env(prog)

@@ -11,7 +11,16 @@ from __future__ import annotations
 import numpy as np
 from numpy.lib.stride_tricks import sliding_window_view
 
+from edgevio.refint.arith import float_path_ok, requant_float
 from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
+
+
+def _rq(v: np.ndarray, multiplier, shift, rounding: str, left_shift: int = 0) -> np.ndarray:
+    """Requantize integer-valued v << left_shift: the exact float64 path when it applies
+    (fast, vectorized), else the int64 transcription. Both give identical values."""
+    if v.dtype.kind == "f" and float_path_ok(v, shift, rounding):
+        return requant_float(v, multiplier, shift, rounding, left_shift)
+    return requant(v.astype(np.int64) << left_shift, multiplier, shift, rounding)
 
 
 def _clamp8(v: np.ndarray, lo: int = -128, hi: int = 127) -> np.ndarray:
@@ -35,51 +44,96 @@ def _pad4(x: np.ndarray, pads, value) -> np.ndarray:
     return np.pad(x, ((0, 0), (0, 0), (top, bottom), (left, right)), constant_values=value)
 
 
+def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
+    """int8 output of accumulators acc (bias not yet added), channel vectors reshaped to `shape`.
+
+    Single rounding with |acc + bias| < 2^21 and a net right shift t <= 52 takes a fused
+    float64 path, exact for the same reasons as arith.requant_float: floor(acc*f + (bias*f
+    + 1/2)) with f = M * 2^-t, every term an exactly representable dyadic rational.
+    """
+    t = 31 - shift.astype(np.int64)
+    if rounding == "single" and bound < (1 << 21) and int(t.max()) <= 52:
+        f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
+        c = bias.astype(np.float64).reshape(shape) * f + 0.5
+        acc *= f
+        acc += c
+        np.floor(acc, out=acc)
+        acc += p["y_zp"]
+        np.clip(acc, p["act_min"], p["act_max"], out=acc)
+        return acc.astype(np.int8)
+    acc += bias.astype(np.float64).reshape(shape)
+    y = _rq(acc, multiplier.reshape(shape), shift.reshape(shape), rounding)
+    return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
+
+
+def _acc_bound(weight, bias, x_zp) -> int:
+    """Largest |accumulator| any int8 input can produce, also covering the zp-folded GEMM."""
+    wsum = np.abs(weight.astype(np.int64)).reshape(weight.shape[0], -1).sum(axis=1)
+    return int((wsum * (255 + abs(int(x_zp))) + np.abs(bias.astype(np.int64))).max(initial=0))
+
+
 def conv(x, weight, bias, multiplier, shift, p, rounding):
     """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis."""
     n, c = x.shape[:2]
     co, cg, kh, kw = weight.shape
     g = p["groups"]
-    xf = _pad4(x.astype(np.float64) - p["x_zp"], p["pads"], 0.0)
-    win = _windows(xf, (kh, kw), p["strides"], p["dilations"])  # N C Ho Wo kh kw
-    ho, wo = win.shape[2], win.shape[3]
-    win = win.reshape(n, g, cg, ho, wo, kh, kw)
-    wf = weight.astype(np.float64).reshape(g, co // g, cg, kh, kw)
-    if cg == 1 and kh * kw <= 16:
-        # depthwise: one input channel per group; a sum of products beats einsum's overheads
-        acc = np.einsum("nghwij,goij->ngohw", win[:, :, 0], wf[:, :, 0], optimize=True)
+    zp = p["x_zp"]
+    bound = _acc_bound(weight, bias, zp)
+    wf = weight.astype(np.float64)
+    if cg == 1 and co == g:
+        # depthwise: one multiply-add per tap over the whole batch; padding holds x_zp -> 0
+        xf = _pad4(x.astype(np.float64) - zp, p["pads"], 0.0)
+        win = _windows(xf, (kh, kw), p["strides"], p["dilations"])  # N C Ho Wo kh kw
+        acc = np.zeros(win.shape[:4])
+        for i in range(kh):
+            for j in range(kw):
+                acc += win[:, :, :, :, i, j] * wf[None, :, 0, i, j, None, None]
+        return _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, (1, co, 1, 1))
+    # im2col in channels-last order, one BLAS product per group. x_zp is folded into the
+    # bias: sum (x - zp) w = sum x w - zp sum w, and padding with zp contributes zp w - zp w.
+    xp = _pad4(x, p["pads"], zp)
+    if kh == kw == 1 and p["strides"] == [1, 1]:
+        win = xp[:, :, :, :, None, None]
     else:
-        acc = np.einsum("ngchwij,gocij->ngohw", win, wf, optimize=True)
-    acc = acc.reshape(n, co, ho, wo).astype(np.int64) + bias.astype(np.int64)[None, :, None, None]
-    y = requant(acc, multiplier[None, :, None, None], shift[None, :, None, None], rounding)
-    return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
+        win = _windows(xp, (kh, kw), p["strides"], p["dilations"])
+    ho, wo = win.shape[2], win.shape[3]
+    og = co // g
+    parts = []
+    for gi in range(g):
+        cols = win[:, gi * cg:(gi + 1) * cg].transpose(0, 2, 3, 1, 4, 5).astype(np.float64).reshape(n * ho * wo, cg * kh * kw)
+        wmat = wf[gi * og:(gi + 1) * og].reshape(og, cg * kh * kw)
+        parts.append(cols @ wmat.T)
+    acc = parts[0] if g == 1 else np.concatenate(parts, axis=1)
+    folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
+    y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (1, co))
+    return y.reshape(n, ho, wo, co).transpose(0, 3, 1, 2)
 
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
-    """x (..., K) -> (..., N): rows are all leading dimensions."""
-    acc = (x.astype(np.float64) - p["x_zp"]) @ weight.astype(np.float64).T
-    acc = acc.astype(np.int64) + bias.astype(np.int64)
-    y = requant(acc, multiplier, shift, rounding)
-    return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
+    """x (..., K) -> (..., N): rows are all leading dimensions; x_zp folded into the bias."""
+    acc = x.astype(np.float64) @ weight.astype(np.float64).T
+    folded = bias.astype(np.int64) - p["x_zp"] * weight.astype(np.int64).sum(axis=1)
+    bound = _acc_bound(weight, bias, p["x_zp"])
+    return _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (weight.shape[0],))
 
 
 def add_sub(a, b, p, rounding, subtract=False):
     ls = p["left_shift"]
-    sa = requant((a.astype(np.int64) - p["a_zp"]) << ls, p["a_mult"], p["a_shift"], rounding)
-    sb = requant((b.astype(np.int64) - p["b_zp"]) << ls, p["b_mult"], p["b_shift"], rounding)
+    sa = _rq(a.astype(np.float64) - p["a_zp"], p["a_mult"], p["a_shift"], rounding, ls).astype(np.int64)
+    sb = _rq(b.astype(np.float64) - p["b_zp"], p["b_mult"], p["b_shift"], rounding, ls).astype(np.int64)
     raw = sa - sb if subtract else sa + sb
     y = requant(raw, p["y_mult"], p["y_shift"], rounding)
     return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
 
 
 def mul(a, b, p, rounding):
-    prod = (a.astype(np.int64) - p["a_zp"]) * (b.astype(np.int64) - p["b_zp"])
-    y = requant(prod << p["left_shift"], p["y_mult"], p["y_shift"], rounding)
+    prod = (a.astype(np.float64) - p["a_zp"]) * (b.astype(np.float64) - p["b_zp"])
+    y = _rq(prod, p["y_mult"], p["y_shift"], rounding, p["left_shift"])
     return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
 
 
 def requantize(x, zp_in, zp_out, mult, shift, rounding, left_shift=0):
-    y = requant((x.astype(np.int64) - zp_in) << left_shift, mult, shift, rounding)
+    y = _rq(x.astype(np.float64) - zp_in, mult, shift, rounding, left_shift)
     return _clamp8(y + zp_out)
 
 
@@ -108,13 +162,13 @@ def avgpool(x, multiplier, shift, p, rounding):
     kh, kw = p["kernel"]
     xs = _pad4(x.astype(np.float64) - p["x_zp"], p["pads"], 0.0)
     win = _windows(xs, (kh, kw), p["strides"], (1, 1))
-    total = win.sum(axis=(4, 5)).astype(np.int64)
+    total = win.sum(axis=(4, 5))
     if p["count_include_pad"] or not any(p["pads"]):
         count = np.full(total.shape[2:], kh * kw, dtype=np.int64)
     else:
         ones = _pad4(np.ones((1, 1) + x.shape[2:]), p["pads"], 0.0)
         count = _windows(ones, (kh, kw), p["strides"], (1, 1)).sum(axis=(4, 5))[0, 0].astype(np.int64)
-    y = requant(total << p["left_shift"], multiplier[count], shift[count], rounding)
+    y = _rq(total, multiplier[count], shift[count], rounding, p["left_shift"])
     return _clamp8(y + p["y_zp"])
 
 

@@ -1,0 +1,132 @@
+"""The vectorized reference kernels against naive loops over the program.py formulas,
+computed with Python integers and arith.multiply_by_quantized_multiplier element by element."""
+
+import numpy as np
+import pytest
+
+from edgevio.refint import kernels as K
+from edgevio.refint.arith import multiply_by_quantized_multiplier as mbqm
+from edgevio.refint.arith import quantize_multipliers
+
+
+def naive_conv(x, w, b, m, s, p, rounding):
+    n, c, h, wd = x.shape
+    co, cg, kh, kw = w.shape
+    top, left, bottom, right = p["pads"]
+    (sh, sw), (dh, dw), g = p["strides"], p["dilations"], p["groups"]
+    ho = (h + top + bottom - dh * (kh - 1) - 1) // sh + 1
+    wo = (wd + left + right - dw * (kw - 1) - 1) // sw + 1
+    y = np.zeros((n, co, ho, wo), dtype=np.int64)
+    og = co // g
+    for bi in range(n):
+        for o in range(co):
+            gi = o // og
+            for i in range(ho):
+                for j in range(wo):
+                    acc = int(b[o])
+                    for ci in range(cg):
+                        for u in range(kh):
+                            for v in range(kw):
+                                r, q = i * sh + u * dh - top, j * sw + v * dw - left
+                                if 0 <= r < h and 0 <= q < wd:
+                                    acc += (int(x[bi, gi * cg + ci, r, q]) - p["x_zp"]) * int(w[o, ci, u, v])
+                    val = int(mbqm(acc, int(m[o]), int(s[o]), rounding)) + p["y_zp"]
+                    y[bi, o, i, j] = min(max(val, p["act_min"]), p["act_max"])
+    return y.astype(np.int8)
+
+
+CONV_CASES = [
+    dict(c=3, co=4, hw=(5, 6), k=(3, 3), strides=[1, 1], pads=[1, 1, 1, 1], dil=[1, 1], g=1),
+    dict(c=4, co=6, hw=(1, 11), k=(1, 5), strides=[1, 2], pads=[0, 2, 0, 1], dil=[1, 1], g=2),
+    dict(c=5, co=5, hw=(6, 6), k=(3, 3), strides=[2, 2], pads=[1, 0, 1, 2], dil=[1, 1], g=5),  # depthwise
+    dict(c=3, co=2, hw=(7, 7), k=(2, 2), strides=[1, 1], pads=[0, 0, 0, 0], dil=[2, 3], g=1),
+    dict(c=6, co=3, hw=(4, 4), k=(1, 1), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=1),
+]
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("case", range(len(CONV_CASES)))
+def test_conv_matches_naive_loops(case, rounding):
+    cfg = CONV_CASES[case]
+    rng = np.random.default_rng(case)
+    x = rng.integers(-128, 128, size=(2, cfg["c"]) + cfg["hw"], dtype=np.int8)
+    w = rng.integers(-127, 128, size=(cfg["co"], cfg["c"] // cfg["g"]) + cfg["k"], dtype=np.int8)
+    b = rng.integers(-5000, 5000, size=cfg["co"]).astype(np.int32)
+    m, s = quantize_multipliers(rng.uniform(1e-4, 3e-2, size=cfg["co"]))
+    p = {"strides": cfg["strides"], "pads": cfg["pads"], "dilations": cfg["dil"], "groups": cfg["g"],
+         "x_zp": int(rng.integers(-20, 20)), "y_zp": int(rng.integers(-10, 10)), "act_min": -128, "act_max": 100}
+    got = K.conv(x, w, b, m, s, p, rounding)
+    assert np.array_equal(got, naive_conv(x, w, b, m, s, p, rounding))
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_conv_large_accumulators_take_the_integer_path(rounding):
+    # |acc| beyond 2^21: the float fast path must step aside and the result stay exact
+    rng = np.random.default_rng(7)
+    x = np.full((1, 64, 1, 3), 127, dtype=np.int8)
+    w = np.full((2, 64, 1, 3), 127, dtype=np.int8)
+    b = np.array([2_000_000, -3], dtype=np.int32)
+    m, s = quantize_multipliers([1e-6, 3e-6])
+    p = {"strides": [1, 1], "pads": [0, 1, 0, 1], "dilations": [1, 1], "groups": 1, "x_zp": -128, "y_zp": 0,
+         "act_min": -128, "act_max": 127}
+    assert np.array_equal(K.conv(x, w, b, m, s, p, rounding), naive_conv(x, w, b, m, s, p, rounding))
+    del rng
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_fc_matches_naive(rounding):
+    rng = np.random.default_rng(3)
+    x = rng.integers(-128, 128, size=(4, 3, 10), dtype=np.int8)
+    w = rng.integers(-127, 128, size=(5, 10), dtype=np.int8)
+    b = rng.integers(-999, 999, size=5).astype(np.int32)
+    m, s = quantize_multipliers(rng.uniform(1e-3, 0.05, size=5))
+    p = {"x_zp": 7, "y_zp": -3, "act_min": -128, "act_max": 127}
+    want = np.zeros((4, 3, 5), dtype=np.int8)
+    for idx in np.ndindex(4, 3):
+        for o in range(5):
+            acc = int(b[o]) + sum((int(x[idx][k]) - 7) * int(w[o, k]) for k in range(10))
+            want[idx][o] = np.clip(int(mbqm(acc, int(m[o]), int(s[o]), rounding)) - 3, -128, 127)
+    assert np.array_equal(K.fc(x, w, b, m, s, p, rounding), want)
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_add_and_mul_match_naive(rounding):
+    rng = np.random.default_rng(4)
+    a = rng.integers(-128, 128, size=(3, 4, 5), dtype=np.int8)
+    bb = rng.integers(-128, 128, size=(1, 4, 1), dtype=np.int8)
+    pa = {"a_zp": 3, "b_zp": -9, "y_zp": 2, "left_shift": 20, "a_mult": 1 << 30, "a_shift": 0,
+          "b_mult": 1500000000, "b_shift": -2, "y_mult": 1800000000, "y_shift": -19, "act_min": -128, "act_max": 127}
+    pm = {"a_zp": 3, "b_zp": -9, "y_zp": 2, "left_shift": 14, "y_mult": 1300000000, "y_shift": -20,
+          "act_min": -128, "act_max": 127}
+    got_add, got_mul = K.add_sub(a, bb, pa, rounding), K.mul(a, bb, pm, rounding)
+    for idx in np.ndindex(a.shape):
+        av, bv = int(a[idx]), int(bb[0, idx[1], 0])
+        sa = int(mbqm((av - 3) << 20, pa["a_mult"], pa["a_shift"], rounding))
+        sb = int(mbqm((bv + 9) << 20, pa["b_mult"], pa["b_shift"], rounding))
+        assert got_add[idx] == np.clip(int(mbqm(sa + sb, pa["y_mult"], pa["y_shift"], rounding)) + 2, -128, 127)
+        prod = (av - 3) * (bv + 9)
+        assert got_mul[idx] == np.clip(int(mbqm(prod << 14, pm["y_mult"], pm["y_shift"], rounding)) + 2, -128, 127)
+
+
+def test_avgpool_counts_only_real_taps():
+    x = np.arange(16, dtype=np.int8).reshape(1, 1, 4, 4)
+    m, s = quantize_multipliers(1.0 / np.maximum(np.arange(10), 1) / 2.0 ** 20)
+    p = {"kernel": [3, 3], "strides": [1, 1], "pads": [1, 1, 1, 1], "count_include_pad": 0, "x_zp": 0, "y_zp": 0,
+         "left_shift": 20}
+    y = K.avgpool(x, m, s, p, "single")
+    # corner (0,0) averages 0,1,4,5 over 4 taps = 2.5 -> 3 (half up); centre (1,1) averages 9 taps of mean 5
+    assert y[0, 0, 0, 0] == 3 and y[0, 0, 1, 1] == 5 and y[0, 0, 3, 3] == round((10 + 11 + 14 + 15) / 4 + 0.5 - 1e-9)
+
+
+def test_softmax_sums_to_one_on_its_grid():
+    rng = np.random.default_rng(5)
+    x = rng.integers(-128, 128, size=(6, 10), dtype=np.int8)
+    scale = 0.1
+    exp_table = np.rint(np.exp(-np.arange(256) * scale) * (1 << 16)).astype(np.int32)
+    from edgevio.refint.arith import quantize_multiplier
+
+    ls = 15
+    mm, ss = quantize_multiplier(2.0 ** -15 / (1 / 256) / 2.0 ** ls)
+    y = K.softmax(x, exp_table, {"axis": 1, "x_zp": 0, "y_zp": -128, "left_shift": ls, "y_mult": mm, "y_shift": ss}, "single")
+    real = np.exp(x * scale) / np.exp(x * scale).sum(axis=1, keepdims=True)
+    assert np.abs((y.astype(int) + 128) / 256.0 - real).max() <= 1.0 / 256 + 1e-6
