@@ -100,6 +100,67 @@ def read_npz(path: str | os.PathLike, what: str = "arrays") -> dict[str, np.ndar
         raise UserError(f"{what} file {path} is not a readable .npz archive ({exc.__class__.__name__}).") from None
 
 
+class LazyNpyMember:
+    """One uncompressed .npz member read slice by slice from disk: memory stays bounded by
+    the slice, whatever the file's size (calibration sets can be large)."""
+
+    def __init__(self, path: Path, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
+        self.path, self.offset, self.dtype, self.shape = path, offset, dtype, shape
+        self.ndim = len(shape)
+        self.row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize if shape else dtype.itemsize
+
+    def __len__(self) -> int:
+        return self.shape[0] if self.shape else 1
+
+    def __getitem__(self, key):
+        if not isinstance(key, slice) or key.step not in (None, 1) or not self.shape:
+            return self.read()[key]
+        start, stop, _ = key.indices(self.shape[0])
+        count = max(stop - start, 0)
+        with open(self.path, "rb") as fh:
+            fh.seek(self.offset + start * self.row_bytes)
+            data = np.fromfile(fh, dtype=self.dtype, count=count * (self.row_bytes // self.dtype.itemsize))
+        return data.reshape((count,) + tuple(self.shape[1:]))
+
+    def read(self) -> np.ndarray:
+        return self[0:len(self)] if self.shape else np.asarray(read_npz(self.path)[""])
+
+    def __array__(self, dtype=None, copy=None):
+        arr = self.read()
+        return arr.astype(dtype) if dtype is not None else arr
+
+
+def open_npz_lazy(path: str | os.PathLike, what: str = "arrays") -> dict[str, Any]:
+    """Like read_npz, but uncompressed C-order members come back as LazyNpyMember."""
+    path = Path(path)
+    if not path.is_file():
+        raise UserError(f"{what} file {path} does not exist.")
+    out: dict[str, Any] = {}
+    try:
+        with zipfile.ZipFile(path) as zf, open(path, "rb") as raw:
+            for info in zf.infolist():
+                name = info.filename[:-4] if info.filename.endswith(".npy") else info.filename
+                if info.compress_type != zipfile.ZIP_STORED:
+                    return read_npz(path, what)
+                raw.seek(info.header_offset)
+                local = raw.read(30)
+                if local[:4] != b"PK\x03\x04":
+                    raise ValueError("bad local header")
+                name_len, extra_len = int.from_bytes(local[26:28], "little"), int.from_bytes(local[28:30], "little")
+                raw.seek(info.header_offset + 30 + name_len + extra_len)
+                version = np.lib.format.read_magic(raw)
+                read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+                shape, fortran, dtype = read_header(raw)
+                if fortran or dtype.hasobject:
+                    return read_npz(path, what)
+                out[name] = LazyNpyMember(path, raw.tell(), dtype, tuple(shape))
+    except UserError:
+        raise
+    except Exception as exc:
+        raise UserError(f"{what} file {path} is not a readable .npz archive ({exc.__class__.__name__}).") from None
+    return out
+
+
 @contextlib.contextmanager
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Build a directory in a temp sibling, then swap it into place (old one removed only then)."""

@@ -118,8 +118,9 @@ def check_calibration(model: onnx.ModelProto, calib: dict[str, np.ndarray], path
             raise UserError(f"calibration array {vi.name!r} in {path} has per-sample shape {tuple(arr.shape[1:])}, but the model input expects {want} (samples first).")
         if arr.dtype.kind not in "fiu":
             raise UserError(f"calibration array {vi.name!r} in {path} has dtype {arr.dtype}; expected numbers.")
-        if not np.all(np.isfinite(arr)):
-            raise UserError(f"calibration array {vi.name!r} in {path} contains NaN or infinite values.")
+        for start in range(0, arr.shape[0], 1024):  # in chunks: arr may be read lazily from disk
+            if arr.dtype.kind == "f" and not np.all(np.isfinite(arr[start:start + 1024])):
+                raise UserError(f"calibration array {vi.name!r} in {path} contains NaN or infinite values.")
         counts.add(arr.shape[0])
     if len(counts) != 1 or 0 in counts:
         raise UserError(f"calibration arrays in {path} disagree on the number of samples or are empty: {sorted(counts)}.")

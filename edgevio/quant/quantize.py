@@ -128,7 +128,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
     model = load_model(model_path, "model")
     if any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in model.graph.node):
         raise UserError(f"{source} already contains QuantizeLinear/DequantizeLinear nodes: it is quantized already.")
-    calib = fileio.read_npz(calib_path, "calibration")
+    calib = fileio.open_npz_lazy(calib_path, "calibration")  # read batch by batch: flat memory
     prepared, prep_stats = prepare(model, source)
     _name_nodes(prepared)
     n = calibrate.check_calibration(prepared, calib, str(calib_path))
