@@ -18,6 +18,8 @@ from edgevio.commands._common import emit_json, json_option
 @click.option("--resume", is_flag=True, help="Continue from the checkpoint at -o (same data and settings).")
 @click.option("--batch-size", default=128, show_default=True, type=click.IntRange(min=1))
 @click.option("--lr", default=1e-3, show_default=True, type=click.FloatRange(min=0, min_open=True))
+@click.option("--schedule", type=click.Choice(["cosine", "constant"]), default="cosine", show_default=True,
+              help="Learning-rate schedule over the planned epochs.")
 @click.option("--alpha", default=3.0, show_default=True, type=float, help="Position loss weight (eq. 5).")
 @click.option("--beta", default=1.0, show_default=True, type=float, help="Rotation loss weight (eq. 5).")
 @click.option("--noise-pos", default=0.05, show_default=True, type=click.FloatRange(min=0),
@@ -35,7 +37,7 @@ from edgevio.commands._common import emit_json, json_option
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1), help="torch CPU threads.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @json_option
-def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, beta, noise_pos, noise_angle,
+def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule, alpha, beta, noise_pos, noise_angle,
             num_sequences, duration, eval_sequences, checkpoint_every, max_steps, threads, quiet, json_path) -> None:
     """Train zoo MODEL (seed000_*) with seed 000's loss (eq. 5) and previous-pose noise.
 
@@ -46,7 +48,7 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, alpha, be
     """
     from edgevio.train.loop import TrainConfig, train
 
-    cfg = TrainConfig(data=data, epochs=epochs, seed=seed, batch_size=batch_size, lr=lr, alpha=alpha, beta=beta,
+    cfg = TrainConfig(data=data, epochs=epochs, seed=seed, batch_size=batch_size, lr=lr, schedule=schedule, alpha=alpha, beta=beta,
                       noise_pos_m=noise_pos, noise_angle_deg=noise_angle, num_sequences=num_sequences, duration_s=duration,
                       val_sequences=max(1, eval_sequences), checkpoint_every=checkpoint_every,
                       max_steps=max_steps, threads=threads)

@@ -26,7 +26,8 @@ class TrainConfig:
     epochs: int = 30
     seed: int = 0
     batch_size: int = 128          # seed 000 Table V
-    lr: float = 5e-4               # Table V (Adam)
+    lr: float = 1e-3               # initial; Table V tested 5e-4 / 1e-3 / 5e-3 (Adam)
+    schedule: str = "cosine"       # "cosine" decay to 0 over the planned epochs, or "constant"
     weight_decay: float = 1e-5     # Table V
     alpha: float = 3.0             # eq. 5 weights, from Table V's tested ranges: position MSE in
     beta: float = 1.0              # m^2 is tiny next to the angle in rad, so alpha at its maximum
@@ -134,6 +135,11 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
         epoch_losses = []
         while state["batch"] < per_epoch and state["step"] < total:
             idx = order[state["batch"] * config.batch_size:(state["batch"] + 1) * config.batch_size]
+            if config.schedule == "cosine":
+                # A function of the step alone, so a resumed run needs no scheduler state.
+                planned = config.epochs * per_epoch
+                for group in opt.param_groups:
+                    group["lr"] = config.lr * 0.5 * (1.0 + math.cos(math.pi * min(state["step"], planned) / planned))
             g = torch.Generator().manual_seed(config.seed * 1_000_003 + state["step"])
             x = perturb_windows(train_x[idx], config.noise_pos_m, config.noise_angle_deg, g)
             x = (x - mean) / scale

@@ -45,9 +45,8 @@ class Seed000VIO(nn.Module):
         self.seq_len, self.in_channels, self.eps = seq_len, in_channels, eps
         dim = embedding_dim or in_channels  # Table V: embedding_dim 0 = no embedding
         self.embed = nn.Conv1d(in_channels, dim, 1) if embedding_dim else nn.Identity()
-        self.pos = nn.Parameter(torch.zeros(1, dim, seq_len)) if positional_encoding else None
-        if self.pos is not None:
-            nn.init.normal_(self.pos, std=0.02)
+        # Learned encoding; a factory call rather than nn.init keeps meta-device builds instant.
+        self.pos = nn.Parameter(0.02 * torch.randn(1, dim, seq_len)) if positional_encoding else None
 
         def make_attention() -> nn.Module:
             if attention == "csa":
