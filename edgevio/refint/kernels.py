@@ -9,7 +9,6 @@ edgevio.refint.arith.
 from __future__ import annotations
 
 import numpy as np
-from numpy.lib.stride_tricks import sliding_window_view
 
 from edgevio.refint.arith import float_path_ok, requant_float
 from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
@@ -27,14 +26,53 @@ def _clamp8(v: np.ndarray, lo: int = -128, hi: int = 127) -> np.ndarray:
     return np.clip(v, lo, hi).astype(np.int8)
 
 
-def _windows(xp: np.ndarray, kernel, strides, dilations) -> np.ndarray:
-    """(N, C, Hp, Wp) -> (N, C, Ho, Wo, kh, kw) views of the receptive fields."""
-    kh, kw = kernel
-    sh, sw = strides
-    dh, dw = dilations
-    span_h, span_w = dh * (kh - 1) + 1, dw * (kw - 1) + 1
-    win = sliding_window_view(xp, (span_h, span_w), axis=(2, 3))
-    return win[:, :, ::sh, ::sw, ::dh, ::dw]
+def _out_size(xp: np.ndarray, kernel, strides, dilations) -> tuple[int, int]:
+    return tuple((xp.shape[2 + a] - dilations[a] * (kernel[a] - 1) - 1) // strides[a] + 1 for a in range(2))
+
+
+def _tap(xp: np.ndarray, i: int, j: int, out_hw, strides, dilations) -> np.ndarray:
+    """The (N, C, Ho, Wo) strided view of padded input xp that kernel tap (i, j) reads."""
+    (ho, wo), (sh, sw), (dh, dw) = out_hw, strides, dilations
+    return xp[:, :, i * dh:i * dh + sh * (ho - 1) + 1:sh, j * dw:j * dw + sw * (wo - 1) + 1:sw]
+
+
+class _Taps:
+    """Views of the padded input read by each kernel tap, for sums/maxima over taps.
+
+    At stride 1 the views are offsets into the flattened (H*W) plane, so each numpy pass
+    runs over long contiguous rows rather than W-wide ones (several times faster); the
+    columns past the right edge are computed and dropped in finish().
+    """
+
+    def __init__(self, xp: np.ndarray, kernel, strides, dilations):
+        self.kernel, self.strides, self.dilations = tuple(kernel), tuple(strides), tuple(dilations)
+        self.out_hw = _out_size(xp, kernel, strides, dilations)
+        self.n, self.c, self.hp, self.wp = xp.shape
+        self.flat = self.strides == (1, 1)
+        if self.flat:
+            ho, wo = self.out_hw
+            self.src = np.ascontiguousarray(xp).reshape(self.n, self.c, self.hp * self.wp)
+            self.length = (ho - 1) * self.wp + wo
+        else:
+            self.src = xp
+
+    def __iter__(self):
+        kh, kw = self.kernel
+        dh, dw = self.dilations
+        for i in range(kh):
+            for j in range(kw):
+                if self.flat:
+                    off = i * dh * self.wp + j * dw
+                    yield i, j, self.src[:, :, off:off + self.length]
+                else:
+                    yield i, j, _tap(self.src, i, j, self.out_hw, self.strides, self.dilations)
+
+    def finish(self, acc: np.ndarray) -> np.ndarray:
+        if not self.flat:
+            return acc
+        ho, wo = self.out_hw
+        full = np.pad(acc, ((0, 0), (0, 0), (0, self.wp - wo))) if self.wp > wo else acc
+        return full.reshape(self.n, self.c, ho, self.wp)[:, :, :, :wo]
 
 
 def _pad4(x: np.ndarray, pads, value) -> np.ndarray:
@@ -82,31 +120,63 @@ def conv(x, weight, bias, multiplier, shift, p, rounding):
     wf = weight.astype(np.float64)
     if cg == 1 and co == g:
         # depthwise: one multiply-add per tap over the whole batch; padding holds x_zp -> 0
-        xf = _pad4(x.astype(np.float64) - zp, p["pads"], 0.0)
-        win = _windows(xf, (kh, kw), p["strides"], p["dilations"])  # N C Ho Wo kh kw
-        acc = np.zeros(win.shape[:4])
-        for i in range(kh):
-            for j in range(kw):
-                acc += win[:, :, :, :, i, j] * wf[None, :, 0, i, j, None, None]
+        taps = _Taps(_pad4(x.astype(np.float64) - zp, p["pads"], 0.0), (kh, kw), p["strides"], p["dilations"])
+        acc = None
+        for i, j, view in taps:
+            term = view * wf[:, 0, i, j].reshape((1, co) + (1,) * (view.ndim - 2))
+            acc = term if acc is None else np.add(acc, term, out=acc)
+        acc = np.ascontiguousarray(taps.finish(acc))
         return _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, (1, co, 1, 1))
-    # im2col in channels-last order, one BLAS product per group. x_zp is folded into the
-    # bias: sum (x - zp) w = sum x w - zp sum w, and padding with zp contributes zp w - zp w.
+    # x_zp is folded into the bias: sum (x - zp) w = sum x w - zp sum w, and padding with zp
+    # contributes zp w - zp w = 0.
+    folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
     xp = _pad4(x, p["pads"], zp)
-    if kh == kw == 1 and p["strides"] == [1, 1]:
-        win = xp[:, :, :, :, None, None]
-    else:
-        win = _windows(xp, (kh, kw), p["strides"], p["dilations"])
-    ho, wo = win.shape[2], win.shape[3]
     og = co // g
+    if p["strides"] == [1, 1]:
+        acc, ho, wo = _conv_stride1(xp, wf, g, p["dilations"])
+        y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (co, 1))
+        n_, hp, wp = n, xp.shape[2], xp.shape[3]
+        full = np.zeros((co, n_ * hp * wp), dtype=np.int8)
+        full[:, :y.shape[1]] = y
+        return full.reshape(co, n_, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3)
+    # strided: im2col in channels-last order, one BLAS product per group
+    ho, wo = _out_size(xp, (kh, kw), p["strides"], p["dilations"])
+    cols = np.empty((n, ho, wo, c, kh, kw))
+    for i in range(kh):
+        for j in range(kw):
+            cols[:, :, :, :, i, j] = _tap(xp, i, j, (ho, wo), p["strides"], p["dilations"]).transpose(0, 2, 3, 1)
     parts = []
     for gi in range(g):
-        cols = win[:, gi * cg:(gi + 1) * cg].transpose(0, 2, 3, 1, 4, 5).astype(np.float64).reshape(n * ho * wo, cg * kh * kw)
+        block = cols[:, :, :, gi * cg:(gi + 1) * cg].reshape(n * ho * wo, cg * kh * kw)
         wmat = wf[gi * og:(gi + 1) * og].reshape(og, cg * kh * kw)
-        parts.append(cols @ wmat.T)
+        parts.append(block @ wmat.T)
     acc = parts[0] if g == 1 else np.concatenate(parts, axis=1)
-    folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
     y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (1, co))
     return y.reshape(n, ho, wo, co).transpose(0, 3, 1, 2)
+
+
+def _conv_stride1(xp: np.ndarray, wf: np.ndarray, groups: int, dilations):
+    """Stride-1 convolution as one large GEMM per kernel tap.
+
+    The padded batch is laid out as (C, N*Hp*Wp); tap (i, j) is then the same matrix shifted
+    by i*dh*Wp + j*dw columns, so acc (Co, positions) = sum over taps of W_tap @ shifted.
+    Positions whose window crosses a row or sample edge are computed and discarded.
+    """
+    n, c, hp, wp = xp.shape
+    co, cg, kh, kw = wf.shape
+    dh, dw = dilations
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    src = xp.transpose(1, 0, 2, 3).astype(np.float64).reshape(c, n * hp * wp)
+    length = n * hp * wp - (dh * (kh - 1) * wp + dw * (kw - 1))
+    og = co // groups
+    acc = np.zeros((co, length))
+    for gi in range(groups):
+        rows, chans = slice(gi * og, (gi + 1) * og), slice(gi * cg, (gi + 1) * cg)
+        for i in range(kh):
+            for j in range(kw):
+                off = i * dh * wp + j * dw
+                acc[rows] += wf[rows, :, i, j] @ src[chans, off:off + length]
+    return acc, ho, wo
 
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
@@ -152,23 +222,32 @@ def lut(x, table):
 
 
 def maxpool(x, p):
-    xp = _pad4(x, p["pads"], -128)
     # padded taps hold -128, the int8 minimum, so they never win unless every tap is padding
-    win = _windows(xp, p["kernel"], p["strides"], p["dilations"])
-    return win.max(axis=(4, 5)).astype(np.int8)
+    taps = _Taps(_pad4(x, p["pads"], -128), p["kernel"], p["strides"], p["dilations"])
+    y = None
+    for _, _, view in taps:
+        y = view.copy() if y is None else np.maximum(y, view, out=y)
+    return taps.finish(y)
 
 
 def avgpool(x, multiplier, shift, p, rounding):
     kh, kw = p["kernel"]
     xs = _pad4(x.astype(np.float64) - p["x_zp"], p["pads"], 0.0)
-    win = _windows(xs, (kh, kw), p["strides"], (1, 1))
-    total = win.sum(axis=(4, 5))
+    out_hw = _out_size(xs, (kh, kw), p["strides"], (1, 1))
+    if not any(p["pads"]) and out_hw == (1, 1):
+        total = xs[:, :, :kh, :kw].sum(axis=(2, 3), keepdims=True)  # a global pool
+    else:
+        taps = _Taps(xs, (kh, kw), p["strides"], (1, 1))
+        total = None
+        for _, _, view in taps:
+            total = view.copy() if total is None else np.add(total, view, out=total)
+        total = taps.finish(total)
     if p["count_include_pad"] or not any(p["pads"]):
-        count = np.full(total.shape[2:], kh * kw, dtype=np.int64)
+        count = np.full(out_hw, kh * kw, dtype=np.int64)
     else:
         ones = _pad4(np.ones((1, 1) + x.shape[2:]), p["pads"], 0.0)
-        count = _windows(ones, (kh, kw), p["strides"], (1, 1)).sum(axis=(4, 5))[0, 0].astype(np.int64)
-    y = _rq(total, multiplier[count], shift[count], rounding, p["left_shift"])
+        count = sum(_tap(ones, i, j, out_hw, p["strides"], (1, 1)) for i in range(kh) for j in range(kw))[0, 0].astype(np.int64)
+    y = _rq(np.ascontiguousarray(total), multiplier[count], shift[count], rounding, p["left_shift"])
     return _clamp8(y + p["y_zp"])
 
 

@@ -1,0 +1,193 @@
+"""Quantizer and reference-interpreter benchmarks (issue 2), each figure beside its peer
+measured in the same run on the same work:
+
+- quantize wall time vs onnxruntime.quantization.quantize_static (same model, calibration
+  set and method);
+- peak RSS of `edgevio quantize` with 10k vs 1k calibration samples (fresh processes);
+- output SQNR of the int8 model vs float on held-out data, edgevio vs quantize_static;
+- reference interpreter throughput vs onnxruntime on the QDQ model, batch 256.
+"""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edgevio import fileio, testmodels
+
+MODELS = ("seed000_csa_mcu", "conv1d", "depthwise_pools")
+
+
+def _export(name: str, path: Path) -> tuple[str, tuple[int, ...]]:
+    """Float ONNX of a zoo or test model; returns its input name and per-sample shape."""
+    import onnx
+
+    if name in testmodels.NAMES:
+        testmodels.export(name, path)
+    else:
+        from edgevio.export import export
+
+        export(name, path)
+    m = onnx.load(str(path))
+    vi = m.graph.input[0]
+    return vi.name, tuple(d.dim_value for d in vi.type.tensor_type.shape.dim[1:])
+
+
+def _data(input_name, shape, n, seed):
+    rng = np.random.default_rng(seed)
+    x = rng.standard_normal((n,) + shape).astype(np.float32)
+    return {input_name: x}
+
+
+class _Reader:
+    def __init__(self, data, name):
+        self.rows = iter([{name: data[name][i:i + 1]} for i in range(len(data[name]))])
+
+    def get_next(self):
+        return next(self.rows, None)
+
+
+def _ort_quantize(fpath, data, name, out, method):
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+    from onnxruntime.quantization.calibrate import CalibrationDataReader  # noqa: F401
+
+    meth = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}[method]
+
+    class R(_Reader, CalibrationDataReader):
+        pass
+
+    quantize_static(str(fpath), str(out), R(data, name), quant_format=QuantFormat.QDQ, per_channel=True,
+                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, calibrate_method=meth,
+                    extra_options={"CalibPercentile": 99.99})
+
+
+def _sqnr(float_path, q_path, data) -> float:
+    from edgevio.infer import run_onnxruntime
+
+    f = run_onnxruntime(float_path, data)
+    q = run_onnxruntime(q_path, data)
+    k = next(iter(f))
+    ref, est = f[k].astype(np.float64), q[k].astype(np.float64)
+    return float(10 * np.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
+
+
+_RSS_SCRIPT = """
+import resource, sys
+from edgevio.quant.quantize import quantize
+quantize(sys.argv[1], sys.argv[2], sys.argv[3])
+print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+"""
+
+
+def _peak_rss_kib(fpath, calib, out) -> int:
+    res = subprocess.run([sys.executable, "-c", _RSS_SCRIPT, str(fpath), str(calib), str(out)],
+                         capture_output=True, text=True, check=True, timeout=1200)
+    return int(res.stdout.strip().splitlines()[-1])
+
+
+def run(quick: bool = False) -> list[dict]:
+    from edgevio.infer import run_onnxruntime  # noqa: F401
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.quant.quantize import quantize
+    from edgevio.refint.interpreter import quantize_inputs, run_program
+
+    rows = []
+    n_cal = 300 if quick else 1000
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        for name in MODELS:
+            fpath = tmp / f"{name}.onnx"
+            inp, shape = _export(name, fpath)
+            calib = _data(inp, shape, n_cal, 0)
+            cpath = tmp / f"{name}.calib.npz"
+            fileio.write_npz(cpath, calib)
+            held = _data(inp, shape, 500, 1)
+            row = {"model": name, "calibration_samples": n_cal}
+            for method in ("minmax", "percentile"):
+                t0 = time.perf_counter()
+                quantize(fpath, cpath, tmp / f"{name}.{method}.q.onnx", method=method, sqnr=False)
+                ours = time.perf_counter() - t0
+                t0 = time.perf_counter()
+                _ort_quantize(fpath, calib, inp, tmp / f"{name}.{method}.ort.q.onnx", method)
+                peer = time.perf_counter() - t0
+                row[f"quantize_s_{method}"] = round(ours, 3)
+                row[f"ort_quantize_s_{method}"] = round(peer, 3)
+                row[f"sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.q.onnx", held), 2)
+                row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.ort.q.onnx", held), 2)
+            t0 = time.perf_counter()
+            quantize(fpath, cpath, tmp / f"{name}.q.onnx")  # the default: mse + SQNR report
+            row["quantize_s_default"] = round(time.perf_counter() - t0, 3)
+            row["sqnr_db_default"] = round(_sqnr(fpath, tmp / f"{name}.q.onnx", held), 2)
+            # interpreter vs onnxruntime on the same QDQ model, batch 256, best of 5
+            prog = lower_qdq(tmp / f"{name}.q.onnx")
+            batch = _data(inp, shape, 256, 2)
+            xq = quantize_inputs(prog, batch)
+            run_program(prog, xq)
+            sess, feed = _ort_batch_session(tmp / f"{name}.q.onnx", batch)
+            t_ref, t_ort = [], []
+            for _ in range(5):
+                t0 = time.perf_counter()
+                run_program(prog, xq)
+                t_ref.append(time.perf_counter() - t0)
+                t0 = time.perf_counter()
+                sess.run(None, feed)
+                t_ort.append(time.perf_counter() - t0)
+            row["refint_ms_b256"] = round(min(t_ref) * 1e3, 2)
+            row["ort_ms_b256"] = round(min(t_ort) * 1e3, 2)
+            rows.append(row)
+        # memory: 1k vs 10k calibration samples of the seed-000 model, fresh processes
+        name = MODELS[0]
+        fpath = tmp / f"{name}.onnx"
+        inp, shape = _export(name, fpath)
+        mem = {"model": name}
+        for n in ((300, 3000) if quick else (1000, 10000)):
+            cpath = tmp / f"mem{n}.npz"
+            fileio.write_npz(cpath, _data(inp, shape, n, 3))
+            mem[f"peak_rss_mib_{n}"] = round(_peak_rss_kib(fpath, cpath, tmp / "mem.q.onnx") / 1024, 1)
+        rows.append(mem)
+    return rows
+
+
+def _ort_batch_session(qpath, batch):
+    import onnx
+    import onnxruntime as ort
+
+    from edgevio.quant.calibrate import batchable_model
+
+    m = batchable_model(onnx.load(str(qpath)))
+    so = ort.SessionOptions()
+    so.log_severity_level = 3
+    so.intra_op_num_threads = 2
+    return ort.InferenceSession(m.SerializeToString(), so, providers=["CPUExecutionProvider"]), batch
+
+
+def format_rows(rows: list[dict]) -> str:
+    out = ["| model | method | quantize s (edgevio / ORT) | held-out SQNR dB (edgevio / ORT) |", "|---|---|---|---|"]
+    for r in rows:
+        if "quantize_s_minmax" not in r:
+            continue
+        for m in ("minmax", "percentile"):
+            out.append(f"| {r['model']} | {m} | {r[f'quantize_s_{m}']} / {r[f'ort_quantize_s_{m}']} | "
+                       f"{r[f'sqnr_db_{m}']} / {r[f'ort_sqnr_db_{m}']} |")
+        out.append(f"| {r['model']} | default (mse, with SQNR report) | {r['quantize_s_default']} / - | {r['sqnr_db_default']} / - |")
+    out += ["", "| model | reference interpreter ms, batch 256 | onnxruntime ms (QDQ) | ratio (ORT time / ref time) |", "|---|---|---|---|"]
+    for r in rows:
+        if "refint_ms_b256" in r:
+            out.append(f"| {r['model']} | {r['refint_ms_b256']} | {r['ort_ms_b256']} | {r['ort_ms_b256'] / r['refint_ms_b256']:.2f} |")
+    for r in rows:
+        ks = sorted(k for k in r if k.startswith("peak_rss"))
+        if ks:
+            a, b = (r[k] for k in sorted(ks, key=lambda k: int(k.rsplit("_", 1)[1])))
+            out += ["", f"peak RSS of edgevio quantize ({r['model']}): {ks[0].rsplit('_', 1)[1]} samples {a} MiB, "
+                        f"{ks[1].rsplit('_', 1)[1]} samples {b} MiB, ratio {b / a:.2f}"]
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    quick = "--quick" in sys.argv
+    print(format_rows(run(quick)))
