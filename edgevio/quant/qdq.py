@@ -7,7 +7,8 @@ biases with scale s_x * s_w[c]. Rules that keep the integer program cheap and ex
   scale and zero point, so they need no requantization;
 - a Relu/Clip right after Conv/Gemm/Add/Sub/Mul gives its range to that op's output, so the
   lowering folds it into the op's clamp;
-- Softmax and Sigmoid outputs use TFLite's fixed grid (1/256, -128), Tanh (1/128, 0).
+- Softmax, Sigmoid and Tanh outputs use their calibrated range like any other tensor (not
+  TFLite's fixed 1/256 grid): measured better SQNR where outputs stay far from 1 (README).
 """
 
 from __future__ import annotations
@@ -26,8 +27,6 @@ ELEMENTWISE_UNARY = {"Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid", "S
 SAME_QPARAMS = {"MaxPool", "GlobalMaxPool", "ReduceMax", "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Transpose",
                 "Slice", "Split", "Pad", "Identity"}
 BINARY = {"Add", "Sub", "Mul"}
-FIXED_OUTPUT = {"Softmax": (1.0 / 256.0, -128), "Sigmoid": (1.0 / 256.0, -128), "HardSigmoid": (1.0 / 256.0, -128),
-                "Tanh": (1.0 / 128.0, 0)}
 FUSABLE_PRODUCERS = {"Conv", "Gemm", "MatMul", "Add", "Sub", "Mul"}
 INT32_MAX = 2**31 - 1
 

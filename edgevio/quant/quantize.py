@@ -68,9 +68,6 @@ def assign_qparams(model: onnx.ModelProto, carried: dict[str, bool], stats, meth
         if not carried.get(node.name):
             continue
         op = node.op_type
-        if op in qdq.FIXED_OUTPUT:
-            s, z = qdq.FIXED_OUTPUT[op]
-            qp[node.output[0]] = qdq.QParams(s, z)
         if op in ("Relu", "Clip"):
             x = node.input[0]
             prod = producer.get(x)
