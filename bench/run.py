@@ -1,0 +1,70 @@
+"""`make bench`: run every benchmark section and print its results as markdown tables.
+
+    python -m bench.run                 # all sections
+    python -m bench.run --only codegen  # some sections
+    python -m bench.run --json out.json # also write the raw numbers
+
+A section is a function returning a list of `Table`s; add yours to SECTIONS.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+from dataclasses import dataclass, field
+from typing import Any, Callable
+
+
+@dataclass
+class Table:
+    title: str
+    columns: list[str]
+    rows: list[list[Any]]
+    notes: list[str] = field(default_factory=list)
+
+    def markdown(self) -> str:
+        def fmt(v: Any) -> str:
+            if isinstance(v, float):
+                return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
+            if isinstance(v, int):
+                return f"{v:,}"
+            return str(v)
+
+        lines = [f"### {self.title}", "", "| " + " | ".join(self.columns) + " |",
+                 "|" + "|".join("---" for _ in self.columns) + "|"]
+        lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in self.rows]
+        lines += [""] + [f"{n}" for n in self.notes]
+        return "\n".join(lines)
+
+
+def _sections() -> dict[str, Callable[[], list[Table]]]:
+    from bench import codegen_bench
+
+    return {"codegen": codegen_bench.run}
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m bench.run")
+    sections = _sections()
+    ap.add_argument("--only", nargs="*", choices=sorted(sections), default=None)
+    ap.add_argument("--json", default=None, help="write the raw tables as JSON")
+    args = ap.parse_args(argv)
+    out: dict[str, Any] = {"machine": platform.platform(), "python": platform.python_version(), "sections": {}}
+    print(f"edgevio benchmarks on {out['machine']} (python {out['python']})\n")
+    for name in args.only or sorted(sections):
+        tables = sections[name]()
+        out["sections"][name] = [t.__dict__ for t in tables]
+        for t in tables:
+            print(t.markdown())
+            print()
+    if args.json:
+        from edgevio import fileio
+
+        fileio.write_json(args.json, out)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
