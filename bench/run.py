@@ -4,7 +4,8 @@
     python -m bench.run --only codegen  # some sections
     python -m bench.run --json out.json # also write the raw numbers
 
-A section is a function returning a list of `Table`s; add yours to SECTIONS.
+A section is a function returning a list of `Table`s (or markdown strings); add yours to
+_sections().
 """
 
 from __future__ import annotations
@@ -39,10 +40,18 @@ class Table:
         return "\n".join(lines)
 
 
-def _sections() -> dict[str, Callable[[], list[Table]]]:
+def _quant_section() -> list[Table | str]:
+    from bench import quant_bench
+
+    rows = quant_bench.run()
+    return [quant_bench.format_rows(rows)]
+
+
+def _sections() -> dict[str, Callable[[], list[Table | str]]]:
+    """Section name -> function returning Tables (or preformatted markdown strings)."""
     from bench import codegen_bench
 
-    return {"codegen": codegen_bench.run}
+    return {"codegen": codegen_bench.run, "quant": _quant_section}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -55,9 +64,9 @@ def main(argv: list[str] | None = None) -> int:
     print(f"edgevio benchmarks on {out['machine']} (python {out['python']})\n")
     for name in args.only or sorted(sections):
         tables = sections[name]()
-        out["sections"][name] = [t.__dict__ for t in tables]
+        out["sections"][name] = [t.__dict__ if isinstance(t, Table) else t for t in tables]
         for t in tables:
-            print(t.markdown())
+            print(t.markdown() if isinstance(t, Table) else t)
             print()
     if args.json:
         from edgevio import fileio
