@@ -119,3 +119,24 @@ def test_vector_file_round_trip():
     data = vectors.encode(p, v)
     assert data[:8] == vectors.MAGIC and len(data) == 8 + 8 + 4 + 3 * 256
     assert np.frombuffer(data[20:276], dtype=np.int8).tolist() == v["x"][0].ravel().tolist()
+
+
+@pytest.mark.arm
+@pytest.mark.parametrize("target,files", [("host", {"fw_host"}), ("cortex-m55", {"fw_host", "fw_m55.elf"})])
+def test_make_firmware_per_target(tmp_path, target, files):
+    import subprocess
+
+    prog = _save(testmodels.mlp(), tmp_path / "prog")
+    compile_model(prog, target, tmp_path / "b")
+    subprocess.run(["make", "-s", "-C", str(tmp_path / "b"), "firmware"], check=True, timeout=300)
+    built = {p.name for p in (tmp_path / "b").iterdir() if p.name.startswith("fw_")}
+    assert built == files
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_qemu_instruction_counts_repeat(tmp_path):
+    prog = _save(testmodels.convnet(), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "b", n_vectors=5)
+    counts = [verify_build(tmp_path / "b", sim="qemu")["timing"]["instructions_per_inference"] for _ in range(2)]
+    assert counts[0] == counts[1] > 0

@@ -67,3 +67,12 @@ def test_verify_raises_checkfailed_on_crash(tmp_path, program_dir):
     main_c.write_text(main_c.read_text().replace("    ev_board_init();\n", "    ev_board_init();\n    return 3;\n", 1))
     with pytest.raises(CheckFailed, match="exited with status 3"):
         verify_build(tmp_path / "b")
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_flipped_weight_named_in_qemu(tmp_path, program_dir):
+    compile_model(program_dir, "cortex-m55", tmp_path / "b")
+    flip_value(tmp_path / "b" / "weights.c", "ev_w_dw2_weight", 4)
+    r = verify_build(tmp_path / "b", sim="qemu")
+    assert r["bytes_differing"] > 0 and r["first_mismatch"]["name"] == "dw2"
