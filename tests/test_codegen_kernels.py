@@ -140,3 +140,24 @@ def test_qemu_instruction_counts_repeat(tmp_path):
     compile_model(prog, "cortex-m55", tmp_path / "b", n_vectors=5)
     counts = [verify_build(tmp_path / "b", sim="qemu")["timing"]["instructions_per_inference"] for _ in range(2)]
     assert counts[0] == counts[1] > 0
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_embedded_vectors_image_matches_reference(tmp_path):
+    """The board form of the harness: vectors linked into flash (QSPI), no file, no arguments."""
+    import subprocess
+
+    from edgevio import fileio
+    from edgevio.sim import qemu
+    from edgevio.verify import parse_output
+
+    prog = _save(testmodels.convnet(), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "b", n_vectors=100)
+    subprocess.run(["make", "-s", "-C", str(tmp_path / "b"), "m55-embedded"], check=True, timeout=300)
+    res = qemu.run(tmp_path / "b/fw_m55_embedded.elf", [], timeout=120, cwd=tmp_path)  # cwd has no vectors.bin
+    assert res.returncode == 0, res.stdout[-300:]
+    run = parse_output(res.stdout.decode())
+    want = fileio.read_npz(tmp_path / "b/expected.npz")["out"].reshape(100, -1)
+    got = np.array([np.frombuffer(run.outputs[v][0], np.int8) for v in range(100)])
+    assert run.done == 100 and (got == want).all()

@@ -31,6 +31,7 @@ SECTIONS
         . = ALIGN(16);
         KEEP(*(.edgevio_weights*))
         . = ALIGN(16);
+        KEEP(*(.edgevio_vectors*))
     } > QSPI
 
     .data :
