@@ -62,3 +62,21 @@ def test_standalone_batchnorm_becomes_mul_add():
     assert [n.op_type for n in prepared.graph.node] == ["Mul", "Add"]
     x = {"x": rng.standard_normal((4, 3, 8)).astype(np.float32)}
     np.testing.assert_allclose(ort_run(model, x)["y"], ort_run(prepared, x)["y"], rtol=1e-5, atol=1e-6)
+
+
+def test_batchnorm_after_gemm_is_folded():
+    rng = np.random.default_rng(3)
+    inits = [numpy_helper.from_array(rng.standard_normal((6, 5)).astype(np.float32), "w"),
+             numpy_helper.from_array(rng.standard_normal(6).astype(np.float32), "b")]
+    inits += [numpy_helper.from_array(v.astype(np.float32), n) for v, n in [
+        (rng.uniform(0.5, 1.5, 6), "gamma"), (rng.uniform(-0.2, 0.2, 6), "beta"),
+        (rng.uniform(-0.5, 0.5, 6), "mean"), (rng.uniform(0.5, 2.0, 6), "var")]]
+    nodes = [helper.make_node("Gemm", ["x", "w", "b"], ["g"], transB=1, name="gemm"),
+             helper.make_node("BatchNormalization", ["g", "gamma", "beta", "mean", "var"], ["y"], name="bn")]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 5])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 6])], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    prepared, stats = prepare(model, "test")
+    assert [n.op_type for n in prepared.graph.node] == ["Gemm"] and stats["folded_batchnorm"] == 1
+    x = {"x": rng.standard_normal((4, 5)).astype(np.float32)}
+    np.testing.assert_allclose(ort_run(model, x)["y"], ort_run(prepared, x)["y"], rtol=1e-5, atol=1e-5)

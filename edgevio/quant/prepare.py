@@ -165,6 +165,20 @@ def _bn_params(g: _Graph, bn: onnx.NodeProto):
     return mult, bias - mean * mult
 
 
+def _fold_scale_into(g: _Graph, prod: onnx.NodeProto, mult: np.ndarray, shift: np.ndarray) -> None:
+    """W' = W * mult (per output channel, axis 0), b' = b * mult + shift."""
+    w = np.asarray(g.inits[prod.input[1]], dtype=np.float64)
+    b = np.asarray(g.inits[prod.input[2]], dtype=np.float64) if len(prod.input) > 2 and prod.input[2] else np.zeros(w.shape[0])
+    w_name, b_name = prod.input[1] + "_bnfold", (prod.name or prod.output[0]) + "_bias_bnfold"
+    g.inits[w_name] = (w * mult.reshape((-1,) + (1,) * (w.ndim - 1))).astype(np.float32)
+    g.inits[b_name] = (b * mult + shift).astype(np.float32)
+    prod.input[1] = w_name
+    if len(prod.input) > 2:
+        prod.input[2] = b_name
+    else:
+        prod.input.append(b_name)
+
+
 def fold_batchnorm(g: _Graph) -> int:
     folded = 0
     for bn in [n for n in g.nodes if n.op_type == "BatchNormalization"]:
@@ -173,31 +187,12 @@ def fold_batchnorm(g: _Graph) -> int:
         mult, shift = _bn_params(g, bn)
         prod = g.producer(bn.input[0])
         single = prod is not None and len(g.consumers(bn.input[0])) == 1 and bn.input[0] not in g.outputs
-        if single and prod.op_type == "Conv" and prod.input[1] in g.inits:
-            w = np.asarray(g.inits[prod.input[1]], dtype=np.float64)
-            b = np.asarray(g.inits[prod.input[2]], dtype=np.float64) if len(prod.input) > 2 and prod.input[2] else np.zeros(w.shape[0])
-            w_name, b_name = prod.input[1] + "_bnfold", (prod.name or prod.output[0]) + "_bias_bnfold"
-            g.inits[w_name] = (w * mult.reshape((-1,) + (1,) * (w.ndim - 1))).astype(np.float32)
-            g.inits[b_name] = (b * mult + shift).astype(np.float32)
-            prod.input[1] = w_name
-            if len(prod.input) > 2:
-                prod.input[2] = b_name
-            else:
-                prod.input.append(b_name)
-            prod.output[0] = bn.output[0]
-            g.nodes.remove(bn)
-        elif single and prod.op_type == "Gemm" and attr(prod, "transB", 0) == 1 and prod.input[1] in g.inits \
-                and float(attr(prod, "alpha", 1.0)) == 1.0 and float(attr(prod, "beta", 1.0)) == 1.0:
-            w = np.asarray(g.inits[prod.input[1]], dtype=np.float64)
-            b = np.asarray(g.inits[prod.input[2]], dtype=np.float64) if len(prod.input) > 2 and prod.input[2] else np.zeros(w.shape[0])
-            w_name, b_name = prod.input[1] + "_bnfold", (prod.name or prod.output[0]) + "_bias_bnfold"
-            g.inits[w_name] = (w * mult[:, None]).astype(np.float32)
-            g.inits[b_name] = (b * mult + shift).astype(np.float32)
-            prod.input[1] = w_name
-            if len(prod.input) > 2:
-                prod.input[2] = b_name
-            else:
-                prod.input.append(b_name)
+        conv_ok = single and prod.op_type == "Conv" and prod.input[1] in g.inits
+        # Gemm with transB=1 keeps output channels on the weight's first axis, like Conv
+        gemm_ok = single and prod.op_type == "Gemm" and attr(prod, "transB", 0) == 1 and prod.input[1] in g.inits \
+            and float(attr(prod, "alpha", 1.0)) == 1.0 and float(attr(prod, "beta", 1.0)) == 1.0
+        if conv_ok or gemm_ok:
+            _fold_scale_into(g, prod, mult, shift)
             prod.output[0] = bn.output[0]
             g.nodes.remove(bn)
         else:
