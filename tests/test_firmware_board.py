@@ -60,3 +60,19 @@ def test_uart_loopback_socket_pyserial(tmp_path):
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
             proc.wait(timeout=5)
+
+
+def test_stm32n6570dk_image_links_at_boot_address(tmp_path):
+    """Skeleton board: the generated build links into the N6 boot ROM's load region."""
+    from edgevio.codegen import testmodels
+    from edgevio.commands.compile import compile_model
+
+    (tmp_path / "prog").mkdir()
+    testmodels.allops().save(tmp_path / "prog")
+    compile_model(tmp_path / "prog", "stm32n6-npu", tmp_path / "b")
+    subprocess.run(["make", "-s", "-C", str(tmp_path / "b"), "n6dk"], check=True, timeout=300)
+    nm = subprocess.run(["arm-none-eabi-nm", str(tmp_path / "b/fw_n6dk.elf")], capture_output=True, text=True).stdout
+    addr = {ln.split()[2]: int(ln.split()[0], 16) for ln in nm.splitlines() if len(ln.split()) == 3}
+    assert addr["ev_vector_table"] == 0x34180400
+    assert 0x34180400 < addr["ev_w_conv1_weight"] < 0x34200000
+    assert 0x34100000 <= addr["ev_arena"] < 0x34180000

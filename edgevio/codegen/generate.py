@@ -25,7 +25,8 @@ from edgevio.lower.program import Program
 
 FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
 TEMPLATES = Path(__file__).resolve().parent / "templates"
-BOARD_FILES = ["board.h", "host/board_host.c", "an547/startup.c", "an547/uart.c", "an547/uart.h", "an547/link.ld"]
+BOARD_FILES = ["board.h", "host/board_host.c", "an547/startup.c", "an547/uart.c", "an547/uart.h", "an547/link.ld",
+               "stm32n6570-dk/startup.c", "stm32n6570-dk/uart.c", "stm32n6570-dk/uart.h", "stm32n6570-dk/link.ld"]
 KERNEL_HEADERS = ["edgevio_arith.h", "edgevio_kernels.h"]
 DEFAULT_VECTORS = 100
 DEFAULT_SEED = 0
