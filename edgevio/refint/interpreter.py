@@ -10,7 +10,7 @@ import os
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from threadpoolctl import threadpool_limits
+from threadpoolctl import ThreadpoolController
 
 from edgevio.errors import UserError
 from edgevio.lower.program import Program, Step
@@ -109,9 +109,20 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
     return counts.pop()
 
 
+_BLAS = None  # created on first use: inspecting the loaded libraries costs ~0.5 ms
+
+
+def _blas_limit(n: int):
+    global _BLAS
+    if _BLAS is None:
+        _BLAS = ThreadpoolController()
+    return _BLAS.limit(limits=n, user_api="blas")
+
+
 def _split(n: int, threads: int | None) -> list[tuple[int, int]]:
+    """Sample chunks for worker threads; small batches are not worth a thread's start-up."""
     threads = min(threads or os.cpu_count() or 1, 8)
-    if n < 64 or threads < 2:
+    if n < 256 or threads < 2:
         return [(0, n)]
     bounds = np.linspace(0, n, threads + 1).astype(int)
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
@@ -135,7 +146,7 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
         chunks = _split(n, threads)
         # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
         # several times slower than one thread (measured), and fight the chunk threads.
-        with threadpool_limits(1, user_api="blas"):
+        with _blas_limit(1):
             if len(chunks) == 1:
                 return _run_batch(prog, inputs, names, 0, n)
             # numpy releases the GIL inside its kernels: sample chunks run in parallel threads
