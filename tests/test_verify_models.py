@@ -60,12 +60,13 @@ def test_calibration_format_inputs(builds, tmp_path):
 
 
 @pytest.mark.slow
-def test_held_out_zoo_model(tmp_path):
-    """seed000_csa_mcu (the CSA VIO model of the zoo, not a test model): same contract."""
+@pytest.mark.parametrize("name", ["seed000_csa_mcu", "seed000_csa"])
+def test_held_out_zoo_model(tmp_path, name):
+    """The CSA VIO models of the zoo (not test models; seed000_csa is the paper's Table V
+    configuration, 134 kB of weights): same contract."""
     from edgevio import export
     from edgevio.quant.quantize import quantize
 
-    name = "seed000_csa_mcu"
     export.export(name, tmp_path / "m.onnx")
     feeds = export.example_inputs(export.load(name).model)
     rng = np.random.default_rng(0)
@@ -80,3 +81,25 @@ def test_held_out_zoo_model(tmp_path):
     import shutil
     if shutil.which("qemu-system-arm") and shutil.which("arm-none-eabi-gcc"):
         assert verify_build(tmp_path / "b", sim="qemu")["bytes_differing"] == 0
+
+
+@pytest.mark.parametrize("name", ["conv1d", "concat_scales", "depthwise_pools"])
+def test_onnxruntime_quantized_models(tmp_path, name):
+    """QDQ models written by onnxruntime's quantize_static (per-channel int8), not edgevio's
+    quantizer: lowered, compiled and bit-exact too."""
+    from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+
+    class Reader(CalibrationDataReader):
+        def __init__(self, data):
+            self.it = iter([{"x": data[i:i + 1]} for i in range(len(data))])
+
+        def get_next(self):
+            return next(self.it, None)
+
+    fp, q = tmp_path / "m.onnx", tmp_path / "m.q.onnx"
+    torch_models.export(name, fp)
+    quantize_static(str(fp), str(q), Reader(torch_models.calibration(name, 32)["x"]), quant_format=QuantFormat.QDQ,
+                    per_channel=True, activation_type=QuantType.QInt8, weight_type=QuantType.QInt8)
+    compile_model(q, "host", tmp_path / "b", n_vectors=100)
+    r = verify_build(tmp_path / "b")
+    assert r["vectors"] == 100 and r["bytes_differing"] == 0
