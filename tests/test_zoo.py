@@ -113,10 +113,13 @@ def test_csa_mixes_the_whole_window():
         assert (csa.value(x) - csa.value(y))[:, :, 3:].abs().max() == 0
 
 
-def test_residual_pose_reads_back_the_previous_pose():
-    model = zoo.get("seed000_csa_mcu").eval()
-    for p in model.head[-1].parameters():
-        torch.nn.init.zeros_(p)  # head outputs 0: the model returns the previous pose
+@pytest.mark.parametrize("mode", ["world", "body"])
+def test_residual_pose_reads_back_the_previous_pose(mode):
+    model = zoo.get("seed000_csa_mcu", residual_pose=mode).eval()
+    last = [model.head[-1]] if mode == "world" else [model.pos_out, model.rot_out]
+    for layer in last:
+        for p in layer.parameters():
+            torch.nn.init.zeros_(p)  # zero correction: the model returns the previous pose
     mean, scale = torch.randn(17), torch.rand(17) + 0.5
     model.set_input_scaler(mean, scale)
     prev = torch.tensor([1.0, -2.0, 0.5, 0.0, 0.0, 0.6, 0.8])
@@ -125,6 +128,24 @@ def test_residual_pose_reads_back_the_previous_pose():
     with torch.no_grad():
         out = model.forward_raw((x - mean) / scale)
     assert torch.allclose(out[0], prev, atol=1e-5)
+
+
+def test_body_residual_composes_the_rotation_increment():
+    """q = q_prev * r: a body-frame increment about z turns the previous attitude about body z."""
+    model = zoo.get("seed000_csa_mcu").eval()
+    assert model.residual_pose == "body"
+    torch.nn.init.zeros_(model.rot_out.weight)
+    with torch.no_grad():
+        model.rot_out.bias.copy_(torch.tensor([0.0, 0.0, 0.1, 0.0]))   # r = (0, 0, 0.1, 1)
+    x = torch.randn(1, 50, 17)
+    q_prev = torch.tensor([0.5, 0.5, 0.5, 0.5])                          # 120 deg about (1,1,1)
+    x[:, :, -4:] = q_prev
+    with torch.no_grad():
+        q = model.forward_raw(x)[0, 3:]
+    from edgevio.train.noise import _quat_mul
+
+    expected = _quat_mul(q_prev[None], torch.tensor([[0.0, 0.0, 0.1, 1.0]]))[0]
+    assert torch.allclose(q, expected, atol=1e-6)
 
 
 def test_seed001_decision_skips_the_visual_encoder():

@@ -18,7 +18,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from edgevio.zoo.blocks import ConvSelfAttention, EncoderBlock, SoftmaxSelfAttention
+from edgevio.zoo.blocks import ConvSelfAttention, EncoderBlock, QuaternionProduct, SoftmaxSelfAttention
 from edgevio.zoo.postprocess import QUAT_EPS, normalize_pose
 
 PAPER_MLP = (128, 96, 128, 256, 128, 32, 96)
@@ -36,7 +36,7 @@ class Seed000VIO(nn.Module):
                  positional_encoding: bool = True, dropout: float = 0.2,
                  mlp_dropout: float = 0.3, use_batch_norm: bool = True,
                  attention: str = "csa", num_heads: int = 2, eps: float = QUAT_EPS,
-                 residual_pose: bool = False):
+                 residual_pose: bool | str = False):
         super().__init__()
         if attention not in ("csa", "softmax"):
             raise ValueError(f"attention must be 'csa' or 'softmax', got {attention!r}")
@@ -70,27 +70,50 @@ class Seed000VIO(nn.Module):
         for h in mlp_dims:
             layers += [nn.Linear(width, h), nn.ReLU(), nn.Dropout(mlp_dropout)]
             width = h
-        layers.append(nn.Linear(width, 7))
+        mode = {False: "none", True: "world"}.get(residual_pose, residual_pose)
+        if mode not in ("none", "world", "body"):
+            raise ValueError(f"residual_pose must be none, world or body, got {residual_pose!r}")
+        self.residual_pose = mode
         self.head = nn.Sequential(*layers)
-        self.residual_pose = residual_pose
-        if residual_pose:
-            # Constant 1x1 conv that picks the previous-pose channels (the last 7) out of the
-            # scaled window and undoes the input scaler: NPU-legal, unlike a Slice/Gather.
-            w = torch.zeros(7, in_channels, 1)
-            w[torch.arange(7), in_channels - 7 + torch.arange(7), 0] = 1.0
-            self.register_buffer("prev_select_weight", w)
-            self.register_buffer("prev_select_bias", torch.zeros(7))
+        if mode == "body":
+            # Position: world-frame correction; orientation: q = q_prev * r with r a
+            # body-frame increment, which is (nearly) linear in the gyro samples, where an
+            # additive world-frame correction is bilinear in q_prev and the gyro.
+            self.pos_out = nn.Linear(width, 3)
+            self.rot_out = nn.Linear(width, 4)
+            nn.init.zeros_(self.rot_out.weight)
+            nn.init.zeros_(self.rot_out.bias)
+            self.register_buffer("identity_quat", torch.tensor([0.0, 0.0, 0.0, 1.0]))
+            self.quat_product = QuaternionProduct()
+        else:
+            self.head.append(nn.Linear(width, 7))
+        if mode != "none":
+            # Constant 1x1 convs that pick the previous-pose channels (the last 7) out of the
+            # scaled window and undo the input scaler: NPU-legal, unlike a Slice/Gather.
+            # Separate position and quaternion picks avoid slicing their output as well.
+            for part, lo, hi in (("pos", 0, 3), ("quat", 3, 7)):
+                w = torch.zeros(hi - lo, in_channels, 1)
+                w[torch.arange(hi - lo), in_channels - 7 + lo + torch.arange(hi - lo), 0] = 1.0
+                self.register_buffer(f"prev_{part}_weight", w)
+                self.register_buffer(f"prev_{part}_bias", torch.zeros(hi - lo))
 
     def set_input_scaler(self, mean, scale) -> None:
         """Tell a residual-pose model how its pose channels were standardized."""
-        if not self.residual_pose:
+        if self.residual_pose == "none":
             return
         mean = torch.as_tensor(mean, dtype=torch.float32)[-7:]
         scale = torch.as_tensor(scale, dtype=torch.float32)[-7:]
-        w = torch.zeros_like(self.prev_select_weight)
-        w[torch.arange(7), self.in_channels - 7 + torch.arange(7), 0] = scale
-        self.prev_select_weight.copy_(w)
-        self.prev_select_bias.copy_(mean)
+        for part, lo, hi in (("pos", 0, 3), ("quat", 3, 7)):
+            w = getattr(self, f"prev_{part}_weight")
+            new = torch.zeros_like(w)
+            new[torch.arange(hi - lo), self.in_channels - 7 + lo + torch.arange(hi - lo), 0] = scale[lo:hi]
+            w.copy_(new)
+            getattr(self, f"prev_{part}_bias").copy_(mean[lo:hi])
+
+    def _previous(self, xt: torch.Tensor, part: str) -> torch.Tensor:
+        # The previous pose is repeated on every row; averaging over T reads it back.
+        y = nn.functional.conv1d(xt, getattr(self, f"prev_{part}_weight"), getattr(self, f"prev_{part}_bias"))
+        return torch.flatten(nn.functional.avg_pool1d(y, self.seq_len), 1)
 
     @property
     def input_spec(self) -> list[tuple[str, tuple[int, ...]]]:
@@ -102,12 +125,14 @@ class Seed000VIO(nn.Module):
         x = self.embed(xt)
         if self.pos is not None:
             x = x + self.pos
-        out = self.head(self.pool(self.blocks(x)))
-        if self.residual_pose:
-            # The previous pose is repeated on every row; averaging over T reads it back.
-            prev = nn.functional.conv1d(xt, self.prev_select_weight, self.prev_select_bias)
-            out = out + torch.flatten(nn.functional.avg_pool1d(prev, self.seq_len), 1)
-        return out
+        h = self.head(self.pool(self.blocks(x)))
+        if self.residual_pose == "none":
+            return h
+        if self.residual_pose == "world":
+            return h + torch.cat([self._previous(xt, "pos"), self._previous(xt, "quat")], dim=1)
+        p = self._previous(xt, "pos") + self.pos_out(h)
+        q = self.quat_product(self._previous(xt, "quat"), self.rot_out(h) + self.identity_quat)
+        return torch.cat([p, q], dim=1)
 
     def postprocess(self, raw: torch.Tensor) -> torch.Tensor:
         return normalize_pose(raw, self.eps)
@@ -121,4 +146,4 @@ class Seed000VIO(nn.Module):
 # as a correction of the previous pose (residual_pose): regressing absolute positions of a
 # 30 m trajectory to centimetres through a ReLU MLP is what the paper's form asks of it.
 MCU_KWARGS = dict(embedding_dim=32, ff_dim=64, mlp_dims=(64, 64, 32), dropout=0.1, mlp_dropout=0.1,
-                  residual_pose=True)
+                  residual_pose="body")
