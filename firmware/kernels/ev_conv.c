@@ -1,15 +1,21 @@
 /* conv: grouped/depthwise 2-D convolution (1-D as H = 1), per-channel requantization.
- * Padded taps hold x_zp, i.e. contribute 0, so each output position only visits the
- * kernel rows/columns that land inside the input (ranges computed once per position). */
+ *
+ * Padded taps hold x_zp, i.e. contribute 0, so they are skipped. Loop order keeps the
+ * innermost loop over a tile of output columns (contiguous input when stride_w = 1), with
+ * int32 accumulators in a small stack tile, so compilers can unroll/vectorize it; the
+ * summation order differs from the reference's but every partial sum is bounded below
+ * 2^31 at compile time (edgevio/codegen/safety.py), so the result is the same integer. */
 #include "edgevio_kernels.h"
 
-/* Number of taps t in [0, k) with 0 <= i0 + t*d < n: returns [lo, hi). */
-static void ev_tap_range(int32_t i0, int32_t d, int32_t k, int32_t n, int32_t *lo, int32_t *hi)
+#define EV_CONV_TILE 64
+
+/* Output columns ow in [0, n_out) whose tap iw = ow*stride + off lands in [0, n_in). */
+static void ev_valid_cols(int32_t off, int32_t stride, int32_t n_in, int32_t n_out, int32_t *lo, int32_t *hi)
 {
-    int32_t a = i0 >= 0 ? 0 : (-i0 + d - 1) / d;
-    int32_t b = n - i0 <= 0 ? 0 : (n - i0 + d - 1) / d;
+    int32_t a = off >= 0 ? 0 : (-off + stride - 1) / stride;
+    int32_t b = n_in - off <= 0 ? 0 : (n_in - off + stride - 1) / stride;
     *lo = a;
-    *hi = b < k ? b : k;
+    *hi = b < n_out ? b : n_out;
 }
 
 void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
@@ -20,35 +26,47 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
     const int32_t hw_in = p->h_in * p->w_in;
     const int32_t ksz = p->kh * p->kw;
     const int32_t x_zp = p->x_zp;
-    int32_t co, oh, ow, ci, ky, kx;
+    const int32_t sw = p->stride_w;
+    int32_t acc[EV_CONV_TILE];
+    int32_t co, oh, t0, ci, ky, kx, j;
     for (co = 0; co < p->c_out; ++co) {
         const int8_t *xg = x + (co / cog) * cg * hw_in;
         const int8_t *wc = w + co * cg * ksz;
         const int32_t b = bias ? bias[co] : 0;
         int8_t *yc = y + co * p->h_out * p->w_out;
         for (oh = 0; oh < p->h_out; ++oh) {
-            const int32_t ih0 = oh * p->stride_h - p->pad_t;
-            int32_t ky_lo, ky_hi;
-            ev_tap_range(ih0, p->dil_h, p->kh, p->h_in, &ky_lo, &ky_hi);
-            for (ow = 0; ow < p->w_out; ++ow) {
-                const int32_t iw0 = ow * p->stride_w - p->pad_l;
-                int32_t kx_lo, kx_hi;
-                int32_t acc = b;
-                ev_tap_range(iw0, p->dil_w, p->kw, p->w_in, &kx_lo, &kx_hi);
-                for (ci = 0; ci < cg; ++ci) {
-                    const int8_t *wk = wc + ci * ksz;
-                    for (ky = ky_lo; ky < ky_hi; ++ky) {
-                        /* an integer row base may be negative (left padding); only in-range
-                         * sums index x, so no out-of-bounds pointer is ever formed */
-                        const int32_t row = (ci * p->h_in + ih0 + ky * p->dil_h) * p->w_in + iw0;
-                        const int8_t *wr = wk + ky * p->kw;
-                        for (kx = kx_lo; kx < kx_hi; ++kx) {
-                            acc += ((int32_t)xg[row + kx * p->dil_w] - x_zp) * (int32_t)wr[kx];
+            for (t0 = 0; t0 < p->w_out; t0 += EV_CONV_TILE) {
+                const int32_t tn = p->w_out - t0 < EV_CONV_TILE ? p->w_out - t0 : EV_CONV_TILE;
+                for (j = 0; j < tn; ++j) {
+                    acc[j] = b;
+                }
+                for (ky = 0; ky < p->kh; ++ky) {
+                    const int32_t ih = oh * p->stride_h - p->pad_t + ky * p->dil_h;
+                    if (ih < 0 || ih >= p->h_in) {
+                        continue;
+                    }
+                    for (kx = 0; kx < p->kw; ++kx) {
+                        /* input column of output column ow: ow*sw + off */
+                        const int32_t off = kx * p->dil_w - p->pad_l;
+                        int32_t lo, hi;
+                        ev_valid_cols(off + t0 * sw, sw, p->w_in, tn, &lo, &hi);
+                        for (ci = 0; ci < cg; ++ci) {
+                            const int32_t wv = wc[(ci * p->kh + ky) * p->kw + kx];
+                            /* index of column t0 + j is base + j*sw; only in-range ones are read */
+                            const int32_t base = ci * hw_in + ih * p->w_in + t0 * sw + off;
+                            if (wv == 0) {
+                                continue;
+                            }
+                            for (j = lo; j < hi; ++j) {
+                                acc[j] += ((int32_t)xg[base + j * sw] - x_zp) * wv;
+                            }
                         }
                     }
                 }
-                yc[oh * p->w_out + ow] =
-                    ev_clamp8(ev_requant(acc, mult[co], shift[co], p->rounding) + p->y_zp, p->act_min, p->act_max);
+                for (j = 0; j < tn; ++j) {
+                    yc[oh * p->w_out + t0 + j] =
+                        ev_clamp8(ev_requant(acc[j], mult[co], shift[co], p->rounding) + p->y_zp, p->act_min, p->act_max);
+                }
             }
         }
     }
