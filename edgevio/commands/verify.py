@@ -25,7 +25,8 @@ def _mismatch_sentence(w: dict) -> str:
 @click.option("--sim", type=click.Choice(SIMS), default="host", show_default=True,
               help="host: gcc binary; qemu: Cortex-M55 ELF in QEMU mps3-an547.")
 @click.option("--sanitize", is_flag=True, help="Host only: run the ASan/UBSan build.")
-@click.option("--placement/--no-placement", default=False, help="Print the placement of every tensor.")
+@click.option("--placement/--no-placement", default=True, show_default=True,
+              help="Print the arena placement of every tensor.")
 @json_option
 def command(build_dir, inputs, sim, sanitize, placement, json_path):
     """Run BUILD_DIR's firmware and compare every output byte with the reference interpreter."""
