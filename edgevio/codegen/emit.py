@@ -34,6 +34,17 @@ class CArray:
     values: list[int]
     key: str        # Program.consts key, for comments and tests
 
+    @property
+    def comment(self) -> str:
+        return comment_safe(f"{self.key}: {self.ctype} x {len(self.values)}")
+
+    @property
+    def text(self) -> str:
+        """Initializer body: 16 int8 or 8 int32 values per line."""
+        per = 16 if self.ctype == "int8_t" else 8
+        rows = [", ".join(c_int(v) for v in self.values[i:i + per]) for i in range(0, len(self.values), per)]
+        return ",\n".join("    " + r for r in rows)
+
 
 @dataclass
 class CStep:

@@ -34,19 +34,16 @@ DEFAULT_SEED = 0
 
 @dataclass
 class Build:
-    files: dict[str, bytes]
-    report: dict[str, Any]
+    files: dict[str, bytes]      # relative path -> bytes (sources, Makefile, vectors.bin, reports)
+    report: dict[str, Any]       # what build.json holds
+    program: Program
+    vectors: dict[str, np.ndarray]
+    expected: dict[str, np.ndarray]
 
 
 def _env() -> jinja2.Environment:
     return jinja2.Environment(loader=jinja2.FileSystemLoader(str(TEMPLATES)), undefined=jinja2.StrictUndefined,
                               keep_trailing_newline=True, trim_blocks=False, autoescape=False)
-
-
-def _array_text(a: emit.CArray) -> str:
-    per = 16 if a.ctype == "int8_t" else 8
-    rows = [", ".join(emit.c_int(v) for v in a.values[i:i + per]) for i in range(0, len(a.values), per)]
-    return ",\n".join("    " + r for r in rows)
 
 
 def random_vectors(program: Program, n: int, seed: int) -> dict[str, np.ndarray]:
@@ -64,9 +61,6 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
     bounds = safety.check_program(program)
     plan = arena.plan_arena(program, alignment=target.alignment)
     cm = emit.emit(program, plan)
-    for a in cm.arrays:
-        a.key_comment = emit.comment_safe(f"{a.key}: {a.ctype} x {len(a.values)}")  # type: ignore[attr-defined]
-        a.text = _array_text(a)  # type: ignore[attr-defined]
     weight_bytes = sum(len(a.values) * (1 if a.ctype == "int8_t" else 4) for a in cm.arrays)
     env = _env()
     ctx = {"m": cm, "target": target.name, "board": target.board, "weight_bytes": weight_bytes,
@@ -97,24 +91,19 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
     }
     files["memory.json"] = (json.dumps(memory, indent=2, sort_keys=True) + "\n").encode()
     files["build.json"] = (json.dumps(report, indent=2, sort_keys=True) + "\n").encode()
-    return Build(files, report | {"_vectors": vecs, "_expected": expected, "_program": program})
+    return Build(files, report, program, vecs, expected)
 
 
 def write(build: Build, out_dir: str | Path) -> None:
-    program: Program = build.report["_program"]
     with fileio.atomic_dir(out_dir) as tmp:
         for rel, data in sorted(build.files.items()):
             path = tmp / rel
             path.parent.mkdir(parents=True, exist_ok=True)
             path.write_bytes(data)
         (tmp / "program").mkdir()
-        program.save(tmp / "program")
-        fileio.write_npz(tmp / "vectors.npz", build.report["_vectors"])
-        fileio.write_npz(tmp / "expected.npz", build.report["_expected"])
-
-
-def public_report(build: Build) -> dict[str, Any]:
-    return {k: v for k, v in build.report.items() if not k.startswith("_")}
+        build.program.save(tmp / "program")
+        fileio.write_npz(tmp / "vectors.npz", build.vectors)
+        fileio.write_npz(tmp / "expected.npz", build.expected)
 
 
 def file_sha256(path: str | Path) -> str:

@@ -69,7 +69,7 @@ def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: in
     sha = generate.file_sha256(model) if Path(model).is_file() else ""
     build = generate.render(program, profile, vecs, n_vectors, seed, Path(model).name, sha)
     generate.write(build, out)
-    report = generate.public_report(build)
+    report = dict(build.report)
     report["compile_seconds"] = round(time.perf_counter() - t0, 3)
     report["out"] = str(out)
     return report
