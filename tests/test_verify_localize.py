@@ -76,3 +76,24 @@ def test_flipped_weight_named_in_qemu(tmp_path, program_dir):
     flip_value(tmp_path / "b" / "weights.c", "ev_w_dw2_weight", 4)
     r = verify_build(tmp_path / "b", sim="qemu")
     assert r["bytes_differing"] > 0 and r["first_mismatch"]["name"] == "dw2"
+
+
+def test_real_cli_and_make_exit_codes(tmp_path, program_dir):
+    """The documented sequence, as a user runs it: compile, make -C BUILD firmware, verify."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    cli_ = [sys.executable, "-m", "edgevio.cli"]
+    b = tmp_path / "b"
+    res = subprocess.run(cli_ + ["compile", str(program_dir), "--target", "host", "-o", str(b)], cwd=root,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr
+    assert subprocess.run(["make", "-s", "-C", str(b), "firmware"], timeout=300).returncode == 0
+    res = subprocess.run(cli_ + ["verify", str(b), "--json", str(tmp_path / "v.json")], cwd=root,
+                         capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0 and "0 bytes differing" in res.stdout
+    flip_value(b / "weights.c", "ev_w_conv1_weight", 7)
+    res = subprocess.run(cli_ + ["verify", str(b)], cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 1 and "conv1" in res.stderr and "Traceback" not in res.stderr

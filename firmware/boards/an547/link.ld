@@ -1,6 +1,7 @@
 /* QEMU mps3-an547 memory map (REFERENCE.md sec. 4). Code and vectors in ITCM, weights in
  * QSPI (read-only at run time, like the STM32N6's external flash), data/bss in DTCM with the
- * heap above them growing toward the stack, the activation arena in SRAM2. */
+ * heap above them growing toward the stack, the activation arena and harness I/O buffers
+ * in SRAM2. */
 MEMORY
 {
     ITCM  (rx)  : ORIGIN = 0x00000000, LENGTH = 512K
@@ -54,10 +55,13 @@ SECTIONS
         __bss_end__ = .;
     } > DTCM
 
+    /* Not zeroed at reset (NOLOAD): every arena and I/O byte is written before it is read. */
     .edgevio_arena (NOLOAD) :
     {
         . = ALIGN(16);
         *(.edgevio_arena*)
+        . = ALIGN(16);
+        *(.edgevio_io*)
     } > SRAM2
 
     /* newlib-rdimon's _sbrk grows the heap from `end` up to the current stack pointer,

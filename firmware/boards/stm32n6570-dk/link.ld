@@ -47,6 +47,8 @@ SECTIONS
         *(COMMON)
         . = ALIGN(16);
         *(.edgevio_arena*)
+        . = ALIGN(16);
+        *(.edgevio_io*)
         . = ALIGN(4);
         __bss_end__ = .;
     } > RAM
