@@ -233,3 +233,122 @@ def qdq_testmodel(name: str, workdir, n_calib: int = 64, method: str = "minmax")
         fileio.write_npz(calib, torch_models.calibration(name, n_calib, seed=0))
         quantize(fp, calib, q, method=method, sqnr=False)
     return q
+
+
+def _out_len(n: int, k: int, s: int, p0: int, p1: int, d: int) -> int:
+    return (n + p0 + p1 - d * (k - 1) - 1) // s + 1
+
+
+def random_program(seed: int, rounding: str = "double", branches: int = 14) -> Program:
+    """Independent branches from one input, each one step with random geometry (strides,
+    asymmetric pads, dilations, groups, broadcast shapes, permutations, slices), all outputs."""
+    rng = np.random.default_rng(1000 + seed)
+    b = _B(seed, rounding)
+    c, h, w = int(rng.integers(2, 5)) * 2, int(rng.integers(5, 12)), int(rng.integers(5, 14))
+    b.tensor("x", (1, c, h, w))
+    outs = []
+    for i in range(branches):
+        kind = ["conv", "dwconv", "maxpool", "avgpool", "add", "mul", "transpose", "pad", "slice", "softmax",
+                "concat", "lut"][i % 12]
+        y = f"y{i}_{kind}"
+        if kind in ("conv", "dwconv", "maxpool", "avgpool"):
+            kh, kw = int(rng.integers(1, 4)), int(rng.integers(1, 5))
+            sh, sw = int(rng.integers(1, 3)), int(rng.integers(1, 4))
+            dh, dw = (int(rng.integers(1, 3)), int(rng.integers(1, 3))) if kind != "avgpool" else (1, 1)
+            pads = [int(v) for v in rng.integers(0, 3, size=4)]
+            pads = [min(pads[0], kh - 1), min(pads[1], kw - 1), min(pads[2], kh - 1), min(pads[3], kw - 1)]
+            ho, wo = _out_len(h, kh, sh, pads[0], pads[2], dh), _out_len(w, kw, sw, pads[1], pads[3], dw)
+            if ho < 1 or wo < 1:
+                kh = kw = sh = sw = dh = dw = 1
+                pads = [0, 0, 0, 0]
+                ho, wo = h, w
+            if kind in ("conv", "dwconv"):
+                groups = c if kind == "dwconv" else int(rng.choice([g for g in (1, 2) if c % g == 0]))
+                co = c * int(rng.integers(1, 3)) if kind == "dwconv" else int(rng.integers(1, 9)) * groups
+                b.tensor(y, (1, co, ho, wo))
+                name = f"b{i}_{kind}"
+                ci = c // groups
+                wts = b.rng.integers(-127, 128, size=(co, ci, kh, kw), dtype=np.int8)
+                bias = b.rng.integers(-3000, 3000, size=co).astype(np.int32)
+                m, s = quantize_multipliers(b._gain(co, ci * kh * kw))
+                for role, arr in (("weight", wts), ("bias", bias), ("multiplier", m), ("shift", s)):
+                    b.consts[f"{name}.{role}"] = arr
+                lo = int(rng.integers(-128, 0))
+                b.add_step("conv", name, ["x"], y, {
+                    "strides": [sh, sw], "pads": pads, "dilations": [dh, dw], "groups": groups,
+                    "x_zp": b.t["x"].zero_point, "y_zp": b.t[y].zero_point, "act_min": lo, "act_max": int(rng.integers(lo + 1, 128)),
+                    "x_shape4": [1, c, h, w], "y_shape4": [1, co, ho, wo]},
+                    {r: f"{name}.{r}" for r in ("weight", "bias", "multiplier", "shift")})
+            else:
+                xt = b.t["x"]
+                b.tensor(y, (1, c, ho, wo), scale=xt.scale if kind == "maxpool" else None,
+                         zp=xt.zero_point if kind == "maxpool" else None)
+                p = {"kernel": [kh, kw], "strides": [sh, sw], "pads": pads, "x_shape4": [1, c, h, w],
+                     "y_shape4": [1, c, ho, wo], "dilations": [dh, dw]}
+                consts = {}
+                if kind == "avgpool":
+                    ls = int(rng.integers(0, 14))
+                    p.update({"count_include_pad": bool(rng.integers(0, 2)), "x_zp": xt.zero_point,
+                              "y_zp": b.t[y].zero_point, "left_shift": ls})
+                    yt = b.t[y]
+                    pairs = [(0, 0)] + [quantize_multiplier(xt.scale / (yt.scale * n) / 2**ls) for n in range(1, kh * kw + 1)]
+                    b.consts[f"b{i}.multiplier"] = np.array([a for a, _ in pairs], dtype=np.int32)
+                    b.consts[f"b{i}.shift"] = np.array([s for _, s in pairs], dtype=np.int32)
+                    consts = {"multiplier": f"b{i}.multiplier", "shift": f"b{i}.shift"}
+                b.add_step(kind, f"b{i}_{kind}", ["x"], y, p, consts)
+        elif kind in ("add", "mul"):
+            shape = [1] + [int(d) if rng.random() < 0.5 else 1 for d in (c, h, w)]
+            shape = shape[int(rng.integers(0, 3)):]  # also lower-rank operands
+            k = f"k{i}"
+            b.const_tensor(k, tuple(shape))
+            b.tensor(y, (1, c, h, w))
+            args = ["x", k] if rng.random() < 0.5 else [k, "x"]
+            if kind == "add":
+                b.addsub(str(rng.choice(["add", "sub"])), f"b{i}_add", args[0], args[1], y)
+            else:
+                b.mul(f"b{i}_mul", args[0], args[1], y, ls=int(rng.integers(0, 16)))
+        elif kind == "transpose":
+            perm = [0] + [int(v) + 1 for v in rng.permutation(3)]
+            shp = b.t["x"].shape
+            b.tensor(y, tuple(shp[d] for d in perm), scale=b.t["x"].scale, zp=b.t["x"].zero_point)
+            b.add_step("transpose", f"b{i}_transpose", ["x"], y, {"perm": perm})
+        elif kind == "pad":
+            pads = [0] + [int(v) for v in rng.integers(0, 3, size=3)] + [0] + [int(v) for v in rng.integers(0, 3, size=3)]
+            shp = b.t["x"].shape
+            b.tensor(y, tuple(shp[d] + pads[d] + pads[d + 4] for d in range(4)), scale=b.t["x"].scale, zp=b.t["x"].zero_point)
+            b.add_step("pad", f"b{i}_pad", ["x"], y, {"pads": pads, "value": int(rng.integers(-128, 128))})
+        elif kind == "slice":
+            shp = b.t["x"].shape
+            starts, ends, steps = [0], [1], [1]
+            for d in shp[1:]:
+                st = int(rng.integers(0, d))
+                starts.append(st)
+                ends.append(int(rng.integers(st + 1, d + 1)))
+                steps.append(int(rng.integers(1, 4)))
+            b.tensor(y, tuple(len(range(a, e, s)) for a, e, s in zip(starts, ends, steps)),
+                     scale=b.t["x"].scale, zp=b.t["x"].zero_point)
+            b.add_step("slice", f"b{i}_slice", ["x"], y, {"starts": starts, "ends": ends, "steps": steps})
+        elif kind == "softmax":
+            b.tensor(y, (1, c, h, w), scale=1 / 256, zp=-128)
+            b.softmax(f"b{i}_softmax", "x", y)
+        elif kind == "concat":
+            axis = int(rng.integers(1, 4))
+            k = f"k{i}"
+            shp = list(b.t["x"].shape)
+            shp[axis] = int(rng.integers(1, 4))
+            b.const_tensor(k, tuple(shp))
+            out = list(b.t["x"].shape)
+            out[axis] += shp[axis]
+            b.tensor(y, tuple(out))
+            ls = int(rng.integers(0, 20))
+            ins = []
+            for n in ("x", k):
+                m, s = quantize_multiplier(b.t[n].scale / b.t[y].scale / 2**ls)
+                ins.append({"identity": False, "zp": b.t[n].zero_point, "mult": m, "shift": s})
+            b.add_step("concat", f"b{i}_concat", ["x", k], y, {"axis": axis - 4 if rng.random() < 0.5 else axis,
+                                                               "y_zp": b.t[y].zero_point, "left_shift": ls, "inputs": ins})
+        else:
+            b.tensor(y, (1, c, h, w))
+            b.lut(f"b{i}_lut", "x", y)
+        outs.append(y)
+    return b.program(["x"], outs)
