@@ -121,3 +121,22 @@ def test_cli_train_bad_input_exits_2(tmp_path, args, needle):
     assert r.exit_code == 2, r.output
     assert needle in r.output and "Traceback" not in r.output
     assert not (tmp_path / "x.pt").exists()
+
+
+def test_cli_model_args_reach_the_checkpoint_and_export(tmp_path):
+    ck = tmp_path / "m.pt"
+    r = CliRunner().invoke(cli, ["train", "seed000_csa_mcu", "-o", str(ck), "--num-sequences", "1", "--duration", "4",
+                                 "--eval-sequences", "1", "--max-steps", "2", "--threads", "1", "--quiet",
+                                 "--model-arg", "ff_dim=16", "--model-arg", "mlp_dims=[16,8]"])
+    assert r.exit_code == 0, r.output
+    kw = load_checkpoint(ck)["kwargs"]
+    assert kw["ff_dim"] == 16 and tuple(kw["mlp_dims"]) == (16, 8) and kw["residual_pose"] == "body"
+    report = ex.export(str(ck), tmp_path / "m.onnx")
+    assert report["max_abs_diff"] <= 1e-4
+
+
+@pytest.mark.parametrize("arg,needle", [("ff_dim", "not KEY=VALUE"), ("no_such=1", "does not accept")])
+def test_cli_bad_model_arg_exits_2(tmp_path, arg, needle):
+    r = CliRunner().invoke(cli, ["train", "seed000_csa_mcu", "-o", str(tmp_path / "x.pt"), "--model-arg", arg,
+                                 "--num-sequences", "1", "--duration", "4", "--quiet"])
+    assert r.exit_code == 2 and needle in r.output

@@ -7,6 +7,25 @@ import click
 from edgevio.commands._common import emit_json, json_option
 
 
+def _parse_model_args(items: tuple[str, ...]) -> dict:
+    import json
+
+    from edgevio.errors import UserError
+
+    out = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UserError(f"--model-arg {item!r} is not KEY=VALUE.")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value  # bare strings, e.g. residual_pose=body
+        if isinstance(out[key], list):
+            out[key] = tuple(out[key])
+    return out
+
+
 @click.command("train")
 @click.argument("model")
 @click.option("--data", default="synthetic", show_default=True,
@@ -35,10 +54,13 @@ from edgevio.commands._common import emit_json, json_option
 @click.option("--checkpoint-every", default=200, show_default=True, type=click.IntRange(min=1), help="Steps.")
 @click.option("--max-steps", default=None, type=click.IntRange(min=1), help="Stop after this many steps in total.")
 @click.option("--threads", default=2, show_default=True, type=click.IntRange(min=1), help="torch CPU threads.")
+@click.option("--model-arg", "model_args", multiple=True, metavar="KEY=VALUE",
+              help="Override a model constructor argument (VALUE is JSON, e.g. dropout=0 or "
+                   "mlp_dims=[64,32]); repeatable.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @json_option
 def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule, alpha, beta, noise_pos, noise_angle,
-            num_sequences, duration, eval_sequences, checkpoint_every, max_steps, threads, quiet, json_path) -> None:
+            num_sequences, duration, eval_sequences, checkpoint_every, max_steps, threads, model_args, quiet, json_path) -> None:
     """Train zoo MODEL (seed000_*) with seed 000's loss (eq. 5) and previous-pose noise.
 
     Checkpoints (model name, kwargs, weights, optimizer, scaler, RNG, counters) are written
@@ -52,7 +74,7 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule,
                       noise_pos_m=noise_pos, noise_angle_deg=noise_angle, num_sequences=num_sequences, duration_s=duration,
                       val_sequences=max(1, eval_sequences), checkpoint_every=checkpoint_every,
                       max_steps=max_steps, threads=threads)
-    report = train(model, output, cfg, resume=resume, progress=not quiet)
+    report = train(model, output, cfg, resume=resume, progress=not quiet, model_kwargs=_parse_model_args(model_args))
     click.echo(f"trained {model}: {report['steps']} steps, {report['epochs_done']} epochs in {report['seconds']} s "
                f"-> {output}")
     click.echo(f"  data: {report['data']}")

@@ -50,8 +50,12 @@ def _epoch_order(seed: int, epoch: int, n: int):
 
 
 def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool = False,
-          progress: bool = True) -> dict[str, Any]:
-    """Train zoo model `model_name` (task pose7) and write checkpoints to `output`."""
+          progress: bool = True, model_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    """Train zoo model `model_name` (task pose7) and write checkpoints to `output`.
+
+    model_kwargs override the zoo entry's constructor arguments; the checkpoint records the
+    merged set, so export rebuilds the same architecture.
+    """
     import torch
 
     from edgevio import zoo
@@ -81,8 +85,10 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
         config = saved
         state = {k: ckpt[k] for k in ("epoch", "batch", "step", "history")}
         model = model_from_checkpoint(ckpt, output)
+        kwargs = dict(ckpt["kwargs"])
     else:
-        model = zoo.get(model_name, init_seed=config.seed)
+        kwargs = {**e.kwargs, **(model_kwargs or {})}
+        model = zoo.get(model_name, init_seed=config.seed, **kwargs)
     seq_len = model.seq_len
     data = load_pose_windows(config.data, config.seed, seq_len, config.num_sequences, config.val_sequences,
                              config.duration_s)
@@ -111,7 +117,7 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
 
     def save() -> None:
         save_checkpoint(output, {
-            "model": model_name, "kwargs": dict(e.kwargs), "state_dict": model.state_dict(),
+            "model": model_name, "kwargs": kwargs, "state_dict": model.state_dict(),
             "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
             "scaler": {"mean": [float(v) for v in scaler.mean], "scale": [float(v) for v in scaler.scale]},
             "config": asdict(config), "data": data.description, **state})
