@@ -146,3 +146,15 @@ def test_compile_report_json(tmp_path):
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["memory"]["arena_bytes"] >= r["memory"]["liveness_lower_bound"] > 0
     assert r["vectors"] == 100 and r["target"] == "cortex-m55"
+
+
+def test_weights_larger_than_target_region_refused(tmp_path):
+    big = _overflowing_fc(0, k=64)
+    big.consts["w"] = np.zeros((2, 64), np.int8)
+    # 2 x 4.5 MiB of weights: over the cortex-m55 profile's 8 MiB QSPI, fine on the host
+    big.tensors["x"] = Tensor("x", (1, 4_718_592), kind="input", zero_point=-128)
+    big.consts["w"] = np.zeros((2, 4_718_592), np.int8)
+    (tmp_path / "prog").mkdir()
+    big.save(tmp_path / "prog")
+    code, out = run("compile", tmp_path / "prog", "--target", "cortex-m55", "-o", tmp_path / "b", "--vectors", 1)
+    assert code == 2 and "qspi" in _one_sentence(out) and not (tmp_path / "b").exists()

@@ -21,3 +21,15 @@ def test_random_geometry_bit_exact(tmp_path, seed):
     r = verify_build(tmp_path / "b", sanitize=True)
     assert r["vectors"] == 100 and len(r["outputs"]) == len(p.outputs)
     assert r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_geometry_bit_exact_m55(tmp_path, seed):
+    p = testmodels.random_program(seed, "single" if seed % 2 else "double")
+    (tmp_path / "prog").mkdir()
+    p.save(tmp_path / "prog")
+    compile_model(tmp_path / "prog", "cortex-m55", tmp_path / "b", n_vectors=100, seed=seed)
+    r = verify_build(tmp_path / "b", sim="qemu")
+    assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]

@@ -21,6 +21,7 @@ from edgevio import fileio
 from edgevio.codegen import emit, safety, vectors
 from edgevio.codegen.targets import TargetProfile
 from edgevio.lower import arena
+from edgevio.errors import UserError
 from edgevio.lower.program import Program
 
 FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
@@ -46,6 +47,23 @@ def _env() -> jinja2.Environment:
                               keep_trailing_newline=True, trim_blocks=False, autoescape=False)
 
 
+def check_regions(target: TargetProfile, weight_bytes: int, arena_bytes: int) -> dict[str, Any]:
+    """Weights and arena against the target profile's regions; UserError if one cannot fit."""
+    codegen = target.raw.get("codegen", {})
+    out = {}
+    for kind, need in (("weights", weight_bytes), ("arena", arena_bytes)):
+        region = codegen.get(f"{kind}_region")
+        if not region:
+            continue
+        if region not in target.memory:
+            raise UserError(f"target profile {target.name} names {kind}_region {region!r}, which is not one of its memory regions.")
+        cap = int(target.memory[region].get("bytes", 0))
+        if cap and need > cap:
+            raise UserError(f"the model's {kind} need {need} bytes but target {target.name}'s {region} region holds {cap}.")
+        out[kind] = {"region": region, "bytes": need, "capacity": cap}
+    return out
+
+
 def random_vectors(program: Program, n: int, seed: int) -> dict[str, np.ndarray]:
     """Uniform int8 over the full range: exercises saturation and every table entry."""
     rng = np.random.default_rng(seed)
@@ -62,6 +80,7 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
     plan = arena.plan_arena(program, alignment=target.alignment)
     cm = emit.emit(program, plan)
     weight_bytes = sum(len(a.values) * (1 if a.ctype == "int8_t" else 4) for a in cm.arrays)
+    regions = check_regions(target, weight_bytes, plan.size)
     env = _env()
     ctx = {"m": cm, "target": target.name, "board": target.board, "weight_bytes": weight_bytes,
            "arm_cflags": target.raw.get("codegen", {}).get("cflags", "-mcpu=cortex-m55 -mthumb -mfloat-abi=hard -O2")}
@@ -82,7 +101,7 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
     for tpl, out in (("vectors.h.j2", "vectors.h"), ("vectors.c.j2", "vectors.c")):
         files[out] = env.get_template(tpl).render(n_bytes=len(vb), text=vtext).encode()
     memory = {"weights_bytes": arena.weights_bytes(program), "c_weights_bytes": weight_bytes,
-              "io_bytes": arena.io_bytes(program), **plan.report(program)}
+              "io_bytes": arena.io_bytes(program), "regions": regions, **plan.report(program)}
     report = {
         "target": target.name, "rounding": program.rounding, "model": model_name, "model_sha256": model_sha256,
         "steps": len(program.steps), "ops": program.summary()["ops"], "vectors": vectors.count(vecs),
