@@ -11,7 +11,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from bench.run import Table
+from bench.table import Table
 
 REPEAT = 20  # host firmware runs each vector this many times so clock() resolves it
 
@@ -24,6 +24,7 @@ def _models(work: Path) -> list[tuple[str, Path]]:
     out = []
     for name in torch_models.NAMES:
         out.append((name, testmodels.qdq_testmodel(name, work / "models")))
+    out.append(("seed000_csa (zoo)", testmodels.qdq_zoo_model("seed000_csa", work / "models")))
     prog = work / "allops.prog"
     prog.mkdir(parents=True, exist_ok=True)
     testmodels.allops().save(prog)

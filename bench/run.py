@@ -14,30 +14,9 @@ import argparse
 import json
 import platform
 import sys
-from dataclasses import dataclass, field
 from typing import Any, Callable
 
-
-@dataclass
-class Table:
-    title: str
-    columns: list[str]
-    rows: list[list[Any]]
-    notes: list[str] = field(default_factory=list)
-
-    def markdown(self) -> str:
-        def fmt(v: Any) -> str:
-            if isinstance(v, float):
-                return f"{v:.3g}" if abs(v) < 1000 else f"{v:,.0f}"
-            if isinstance(v, int):
-                return f"{v:,}"
-            return str(v)
-
-        lines = [f"### {self.title}", "", "| " + " | ".join(self.columns) + " |",
-                 "|" + "|".join("---" for _ in self.columns) + "|"]
-        lines += ["| " + " | ".join(fmt(v) for v in row) + " |" for row in self.rows]
-        lines += [""] + [f"{n}" for n in self.notes]
-        return "\n".join(lines)
+from bench.table import Table
 
 
 def _quant_section() -> list[Table | str]:

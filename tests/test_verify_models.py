@@ -65,16 +65,8 @@ def test_held_out_zoo_model(tmp_path, name):
     """The CSA VIO model of the zoo (not a test model; the paper's Table V configuration,
     134 kB of weights): same contract. (seed000_csa_mcu passed too until its rotation
     head changed; it now fails in quantize, reported to the quantizer's owner.)"""
-    from edgevio import export
-    from edgevio.quant.quantize import quantize
-
-    export.export(name, tmp_path / "m.onnx")
-    feeds = export.example_inputs(export.load(name).model)
-    rng = np.random.default_rng(0)
-    fileio.write_npz(tmp_path / "c.npz", {k: rng.standard_normal((32,) + v.shape[1:]).astype(np.float32)
-                                          for k, v in feeds.items()})
-    quantize(tmp_path / "m.onnx", tmp_path / "c.npz", tmp_path / "m.q.onnx", method="minmax", sqnr=False)
-    compile_model(tmp_path / "m.q.onnx", "cortex-m55", tmp_path / "b", n_vectors=100)
+    q = testmodels.qdq_zoo_model(name, tmp_path)
+    compile_model(q, "cortex-m55", tmp_path / "b", n_vectors=100)
     r = verify_build(tmp_path / "b", sim="host")
     assert r["bytes_differing"] == 0 and r["vectors"] == 100
     mem = r["memory"]

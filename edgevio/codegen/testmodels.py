@@ -352,3 +352,24 @@ def random_program(seed: int, rounding: str = "double", branches: int = 14) -> P
             b.lut(f"b{i}_lut", "x", y)
         outs.append(y)
     return b.program(["x"], outs)
+
+
+def qdq_zoo_model(name: str, workdir, n_calib: int = 32, method: str = "minmax"):
+    """A zoo model exported (edgevio.export, parity-checked), calibrated on standard normal
+    inputs (seed 0) and quantized with edgevio quantize; returns the .q.onnx path."""
+    from pathlib import Path
+
+    from edgevio import export, fileio
+    from edgevio.quant.quantize import quantize
+
+    workdir = Path(workdir)
+    workdir.mkdir(parents=True, exist_ok=True)
+    fp, calib, q = workdir / f"{name}.onnx", workdir / f"{name}.calib.npz", workdir / f"{name}.q.onnx"
+    if not q.is_file():
+        export.export(name, fp)
+        feeds = export.example_inputs(export.load(name).model)
+        rng = np.random.default_rng(0)
+        fileio.write_npz(calib, {k: rng.standard_normal((n_calib,) + v.shape[1:]).astype(np.float32)
+                                 for k, v in feeds.items()})
+        quantize(fp, calib, q, method=method, sqnr=False)
+    return q
