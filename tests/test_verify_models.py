@@ -96,3 +96,19 @@ def test_onnxruntime_quantized_models(tmp_path, name):
     compile_model(q, "host", tmp_path / "b", n_vectors=100)
     r = verify_build(tmp_path / "b")
     assert r["vectors"] == 100 and r["bytes_differing"] == 0
+
+
+def test_single_rounding_lowering(builds, tmp_path):
+    """--rounding single lowers with TFLITE_SINGLE_ROUNDING arithmetic; still bit-exact, and
+    really different from the double-rounding build on some bytes."""
+    from pathlib import Path
+
+    root = Path(builds["residual_add"]).parent
+    q = root / "models" / "residual_add.q.onnx"
+    rep = compile_model(q, "host", tmp_path / "b", n_vectors=100, seed=1, rounding="single")
+    assert rep["rounding"] == "single"
+    r = verify_build(tmp_path / "b")
+    assert r["bytes_differing"] == 0
+    single = fileio.read_npz(tmp_path / "b" / "expected.npz")
+    double = fileio.read_npz(Path(builds["residual_add"]) / "expected.npz")
+    assert any((single[k] != double[k]).any() for k in single)
