@@ -76,3 +76,13 @@ def test_stm32n6570dk_image_links_at_boot_address(tmp_path):
     assert addr["ev_vector_table"] == 0x34180400
     assert 0x34180400 < addr["ev_w_conv1_weight"] < 0x34200000
     assert 0x34100000 <= addr["ev_arena"] < 0x34180000
+
+
+@pytest.mark.parametrize("iterations", [1_000_000, 200_000_000])  # the second spans SysTick wraps
+def test_instruction_count_from_systick(tmp_path, iterations):
+    """Under -icount shift=0, SysTick ticks x 31.25 is the instruction count (3 per iteration)."""
+    elf = build_m55(tmp_path, [FW / "tests/tick_check.c"], "ticks")
+    res = qemu.run(elf, [str(iterations)], timeout=60)
+    hi, lo = res.stdout.decode().split()[1:3]
+    instructions = ((int(hi) << 32) | int(lo)) * qemu.INSTRUCTIONS_PER_SYSTICK
+    assert abs(instructions - 3 * iterations) <= 64

@@ -138,9 +138,15 @@ void SysTick_Handler(void)
 
 void ev_board_init(void)
 {
+    uint32_t spins;
     SYST_RVR = SYSTICK_RELOAD;
     SYST_CVR = 0u;
     SYST_CSR = 7u; /* enable, interrupt on wrap, processor clock */
+    /* The current value reads 0 until the first reload; wait for it (bounded) so the first
+     * reading is not taken as a full period, then start the wrap count from there. */
+    for (spins = 0; SYST_CVR == 0u && spins < 1000000u; ++spins) {
+    }
+    ev_systick_wraps = 0u;
 }
 
 uint64_t ev_board_ticks(void)
