@@ -48,11 +48,12 @@ def test_qemu_bit_exact(builds, name):
     assert r["timing"]["instructions_per_inference"] > 1000
 
 
-def test_calibration_format_inputs(builds, tmp_path):
+@pytest.mark.parametrize("sim", ["host", pytest.param("qemu", marks=[pytest.mark.arm, pytest.mark.qemu])])
+def test_calibration_format_inputs(builds, tmp_path, sim):
     """--inputs X.npz in the calibration format (float, model input names) is quantized first."""
     name = "concat_scales"
     fileio.write_npz(tmp_path / "x.npz", torch_models.calibration(name, 101, seed=9))
-    r = verify_build(builds[name], inputs_path=tmp_path / "x.npz")
+    r = verify_build(builds[name], inputs_path=tmp_path / "x.npz", sim=sim)
     assert r["vectors"] == 101 and r["bytes_differing"] == 0
     with pytest.raises(Exception, match="expected the model inputs"):
         np.savez(tmp_path / "bad.npz", nope=np.zeros((2, 3), np.float32))
