@@ -107,14 +107,27 @@ def _prod(shape) -> int:
     return int(np.prod(shape, dtype=np.int64)) if len(shape) else 1
 
 
-def _arr(vals, n=MAX_DIMS) -> str:
-    vals = [int(v) for v in vals] + [0] * (n - len(vals))
-    return "{" + ", ".join(c_int(v) for v in vals) + "}"
-
-
 def _check_rank(step: Step, rank: int) -> None:
     if rank > MAX_DIMS:
         raise UserError(f"step {step.name!r} has rank {rank} > {MAX_DIMS}, which the C kernels do not support.")
+
+
+def init(**fields) -> str:
+    """C99 designated initializer: init(a=1, b=[2, 3], c="X") -> "{.a = 1, .b = {2, 3}, .c = X}".
+    Field names make the generated structs readable and immune to member reordering."""
+    def val(v):
+        if isinstance(v, (list, tuple)):
+            return "{" + ", ".join(val(x) for x in v) + "}"
+        if isinstance(v, (bool, np.bool_)):
+            return "1" if v else "0"
+        if isinstance(v, (int, np.integer)):
+            return c_int(int(v))
+        return str(v)
+    return "{" + ", ".join(f".{k} = {val(v)}" for k, v in fields.items()) + "}"
+
+
+def _dims(vals) -> list[int]:
+    return [int(v) for v in vals] + [0] * (MAX_DIMS - len(vals))
 
 
 def bcast(step: Step, a_shape, b_shape, y_shape) -> str:
@@ -131,16 +144,16 @@ def bcast(step: Step, a_shape, b_shape, y_shape) -> str:
     sa, sb = strides_for(a_shape), strides_for(b_shape)
     keep = [i for i in range(r) if y[i] != 1]
     _check_rank(step, len(keep))
-    shape = [y[i] for i in keep]
-    return (f"{{{len(keep)}, {_prod(y)}, {_arr(shape)}, {_arr([sa[i] for i in keep])}, "
-            f"{_arr([sb[i] for i in keep])}}}")
+    return init(rank=len(keep), count=_prod(y), shape=_dims([y[i] for i in keep]),
+                a_strides=_dims([sa[i] for i in keep]), b_strides=_dims([sb[i] for i in keep]))
 
 
 def copy_params(step: Step, shape, src_base, src_strides, dst_base, dst_strides) -> str:
     keep = [i for i, d in enumerate(shape) if int(d) != 1]
     _check_rank(step, len(keep))
-    return (f"{{{len(keep)}, {_prod(shape)}, {int(src_base)}, {int(dst_base)}, {_arr([shape[i] for i in keep])}, "
-            f"{_arr([src_strides[i] for i in keep])}, {_arr([dst_strides[i] for i in keep])}}}")
+    return init(rank=len(keep), count=_prod(shape), src_base=src_base, dst_base=dst_base,
+                shape=_dims([shape[i] for i in keep]), src_strides=_dims([src_strides[i] for i in keep]),
+                dst_strides=_dims([dst_strides[i] for i in keep]))
 
 
 def shape4(program: Program, step: Step, key: str, tensor: str) -> tuple[int, int, int, int]:
@@ -209,31 +222,38 @@ class Emitter:
             w = self.p.consts[s.consts["weight"]]
             kh, kw = (int(w.shape[2]), int(w.shape[3])) if w.ndim == 4 else (1, int(w.shape[-1]))
             pads, st, dil = p["pads"], p["strides"], p.get("dilations", [1, 1])
-            decls.append(f"static const ev_conv_params {P} = {{{x4[1]}, {x4[2]}, {x4[3]}, {y4[1]}, {y4[2]}, {y4[3]}, "
-                         f"{kh}, {kw}, {st[0]}, {st[1]}, {pads[0]}, {pads[1]}, {dil[0]}, {dil[1]}, "
-                         f"{p['groups']}, {p['x_zp']}, {p['y_zp']}, {p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            decls.append(f"static const ev_conv_params {P} = " + init(
+                c_in=x4[1], h_in=x4[2], w_in=x4[3], c_out=y4[1], h_out=y4[2], w_out=y4[3], kh=kh, kw=kw,
+                stride_h=st[0], stride_w=st[1], pad_t=pads[0], pad_l=pads[1], dil_h=dil[0], dil_w=dil[1],
+                groups=p["groups"], x_zp=p["x_zp"], y_zp=p["y_zp"], act_min=p["act_min"], act_max=p["act_max"],
+                rounding=self.rounding) + ";")
             calls.append(f"ev_conv(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
         elif op == "fc":
             w = self.p.consts[s.consts["weight"]]
             n_out, k = w.shape
             rows = yt.size // n_out
-            decls.append(f"static const ev_fc_params {P} = {{{rows}, {k}, {n_out}, {p['x_zp']}, {p['y_zp']}, "
-                         f"{p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            decls.append(f"static const ev_fc_params {P} = " + init(
+                rows=rows, k=k, n=n_out, x_zp=p["x_zp"], y_zp=p["y_zp"], act_min=p["act_min"], act_max=p["act_max"],
+                rounding=self.rounding) + ";")
             calls.append(f"ev_fc(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
         elif op in ("add", "sub"):
             bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
-            decls.append(f"static const ev_add_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, {p['left_shift']}, "
-                         f"{c_int(p['a_mult'])}, {p['a_shift']}, {c_int(p['b_mult'])}, {p['b_shift']}, {c_int(p['y_mult'])}, "
-                         f"{p['y_shift']}, {p['act_min']}, {p['act_max']}, {1 if op == 'sub' else 0}, {self.rounding}}};")
+            decls.append(f"static const ev_add_params {P} = " + init(
+                bc=bc, a_zp=p["a_zp"], b_zp=p["b_zp"], y_zp=p["y_zp"], left_shift=p["left_shift"],
+                a_mult=p["a_mult"], a_shift=p["a_shift"], b_mult=p["b_mult"], b_shift=p["b_shift"],
+                y_mult=p["y_mult"], y_shift=p["y_shift"], act_min=p["act_min"], act_max=p["act_max"],
+                subtract=op == "sub", rounding=self.rounding) + ";")
             calls.append(f"ev_add(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "mul":
             bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
-            decls.append(f"static const ev_mul_params {P} = {{{bc}, {p['a_zp']}, {p['b_zp']}, {p['y_zp']}, {ls(p)}, "
-                         f"{c_int(p['y_mult'])}, {p['y_shift']}, {p['act_min']}, {p['act_max']}, {self.rounding}}};")
+            decls.append(f"static const ev_mul_params {P} = " + init(
+                bc=bc, a_zp=p["a_zp"], b_zp=p["b_zp"], y_zp=p["y_zp"], left_shift=ls(p), y_mult=p["y_mult"],
+                y_shift=p["y_shift"], act_min=p["act_min"], act_max=p["act_max"], rounding=self.rounding) + ";")
             calls.append(f"ev_mul(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "requantize":
-            decls.append(f"static const ev_requantize_params {P} = {{{yt.size}, {p['x_zp']}, {p['y_zp']}, {ls(p)}, "
-                         f"{c_int(p['mult'])}, {p['shift']}, {self.rounding}}};")
+            decls.append(f"static const ev_requantize_params {P} = " + init(
+                count=yt.size, x_zp=p["x_zp"], y_zp=p["y_zp"], left_shift=ls(p), mult=p["mult"], shift=p["shift"],
+                rounding=self.rounding) + ";")
             calls.append(f"ev_requantize(&{P}, {xs[0]}, {yp});")
         elif op == "concat":
             rank = len(yt.shape)
@@ -242,10 +262,12 @@ class Emitter:
             rows = []
             for name, q in zip(s.inputs, p["inputs"]):
                 inner = _prod(self.p.tensors[name].shape[axis:])
-                rows.append(f"{{{inner}, {q.get('zp', 0)}, {c_int(q.get('mult', 0))}, {q.get('shift', 0)}, "
-                            f"{1 if q.get('identity') else 0}}}")
+                rows.append(init(inner=inner, zp=q.get("zp", 0), mult=q.get("mult", 0), shift=q.get("shift", 0),
+                                 identity=bool(q.get("identity"))))
             decls.append(f"static const ev_concat_input {P}_in[{len(rows)}] = {{{', '.join(rows)}}};")
-            decls.append(f"static const ev_concat_params {P} = {{{len(rows)}, {outer}, {p['y_zp']}, {ls(p)}, {self.rounding}, {P}_in}};")
+            decls.append(f"static const ev_concat_params {P} = " + init(
+                n_inputs=len(rows), outer=outer, y_zp=p["y_zp"], left_shift=ls(p), rounding=self.rounding,
+                **{"in": f"{P}_in"}) + ";")
             calls.append(f"{{ const int8_t *const xs[{len(xs)}] = {{{', '.join(xs)}}}; ev_concat(&{P}, xs, {yp}); }}")
         elif op == "lut":
             calls.append(f"ev_lut({yt.size}, {c['table']}, {xs[0]}, {yp});")
@@ -253,20 +275,23 @@ class Emitter:
             x4, y4 = shape4(self.p, s, "x_shape4", s.inputs[0]), shape4(self.p, s, "y_shape4", y)
             k, st, pads = p["kernel"], p["strides"], p["pads"]
             dil = p.get("dilations", [1, 1]) if op == "maxpool" else [1, 1]
-            geom = (f"{{{x4[1]}, {x4[2]}, {x4[3]}, {y4[2]}, {y4[3]}, {k[0]}, {k[1]}, {st[0]}, {st[1]}, "
-                    f"{pads[0]}, {pads[1]}, {dil[0]}, {dil[1]}}}")
+            geom = init(c=x4[1], h_in=x4[2], w_in=x4[3], h_out=y4[2], w_out=y4[3], kh=k[0], kw=k[1],
+                        stride_h=st[0], stride_w=st[1], pad_t=pads[0], pad_l=pads[1], dil_h=dil[0], dil_w=dil[1])
             if op == "maxpool":
                 decls.append(f"static const ev_pool_geom {P} = {geom};")
                 calls.append(f"ev_maxpool(&{P}, {xs[0]}, {yp});")
             else:
-                decls.append(f"static const ev_avgpool_params {P} = {{{geom}, {1 if p['count_include_pad'] else 0}, "
-                             f"{p['x_zp']}, {p['y_zp']}, {ls(p)}, {self.rounding}}};")
+                decls.append(f"static const ev_avgpool_params {P} = " + init(
+                    g=geom, count_include_pad=bool(p["count_include_pad"]), x_zp=p["x_zp"], y_zp=p["y_zp"],
+                    left_shift=ls(p), rounding=self.rounding) + ";")
                 calls.append(f"ev_avgpool(&{P}, {xs[0]}, {c['multiplier']}, {c['shift']}, {yp});")
         elif op == "softmax":
             rank = len(yt.shape)
             axis = int(p["axis"]) % rank
-            decls.append(f"static const ev_softmax_params {P} = {{{_prod(yt.shape[:axis])}, {yt.shape[axis]}, "
-                         f"{_prod(yt.shape[axis + 1:])}, {p['y_zp']}, {ls(p)}, {c_int(p['y_mult'])}, {p['y_shift']}, {self.rounding}}};")
+            decls.append(f"static const ev_softmax_params {P} = " + init(
+                outer=_prod(yt.shape[:axis]), axis_len=yt.shape[axis], inner=_prod(yt.shape[axis + 1:]),
+                y_zp=p["y_zp"], left_shift=ls(p), y_mult=p["y_mult"], y_shift=p["y_shift"],
+                rounding=self.rounding) + ";")
             calls.append(f"ev_softmax(&{P}, {c['exp_table']}, {xs[0]}, {yp});")
         elif op == "reshape":
             if yp != xs[0]:  # aliased by the planner: same bytes, nothing to move
