@@ -158,3 +158,18 @@ def test_weights_larger_than_target_region_refused(tmp_path):
     big.save(tmp_path / "prog")
     code, out = run("compile", tmp_path / "prog", "--target", "cortex-m55", "-o", tmp_path / "b", "--vectors", 1)
     assert code == 2 and "qspi" in _one_sentence(out) and not (tmp_path / "b").exists()
+
+
+def test_bound_uses_producer_clamp():
+    """A producer's clamp narrows the next layer's input range, hence its bound."""
+    from edgevio.codegen.safety import check_program, step_bound
+
+    p = testmodels.convnet()
+    dw = next(s for s in p.steps if s.name == "dw")  # reads c1, written by "stem"
+    stem = next(s for s in p.steps if s.name == "stem")
+    stem.params["act_min"], stem.params["act_max"] = 100, 120
+    zp = dw.params["x_zp"]
+    w = np.abs(p.consts["dw.weight"].astype(np.int64)).reshape(8, -1).sum(axis=1)
+    b = np.abs(p.consts["dw.bias"].astype(np.int64))
+    assert check_program(p)["dw"] == int((b + w * max(abs(100 - zp), abs(120 - zp))).max())
+    assert check_program(p)["dw"] < step_bound(p, dw)  # without ranges: the full int8 range

@@ -20,8 +20,18 @@ from edgevio.lower.program import Program, Step
 LIMIT = 2**31 - 1
 
 
-def _xmax(zp: int) -> int:
-    return max(abs(-128 - int(zp)), abs(127 - int(zp)))
+def _xmax(zp: int, lo: int = -128, hi: int = 127) -> int:
+    return max(abs(int(lo) - int(zp)), abs(int(hi) - int(zp)))
+
+
+def value_ranges(program: Program) -> dict[str, tuple[int, int]]:
+    """int8 range each tensor can take: its producer's clamp where it has one (a fused ReLU
+    gives [y_zp, 127]), else the full int8 range. Tightens the conv/fc bounds."""
+    out: dict[str, tuple[int, int]] = {}
+    for s in program.steps:
+        if "act_min" in s.params and "act_max" in s.params:
+            out[s.outputs[0]] = (max(-128, int(s.params["act_min"])), min(127, int(s.params["act_max"])))
+    return out
 
 
 def _check_multipliers(step: Step, mult, shift) -> None:
@@ -47,14 +57,15 @@ def _shifted(step: Step, v: int, ls: int, why: str) -> int:
     return v << ls
 
 
-def step_bound(program: Program, step: Step) -> int:
+def step_bound(program: Program, step: Step, ranges: dict[str, tuple[int, int]] | None = None) -> int:
     """Largest |int32 intermediate| the step can produce; raises UserError past int32."""
     p, c = step.params, {r: program.consts[k] for r, k in step.consts.items()}
     op = step.op
     if op in ("conv", "fc"):
+        lo, hi = (ranges or {}).get(step.inputs[0], (-128, 127))
         w = np.abs(c["weight"].astype(np.int64)).reshape(c["weight"].shape[0], -1).sum(axis=1)
         b = np.abs(c["bias"].astype(np.int64)) if "bias" in c else np.zeros_like(w)
-        bound = int((b + w * _xmax(p["x_zp"])).max()) if w.size else 0
+        bound = int((b + w * _xmax(p["x_zp"], lo, hi)).max()) if w.size else 0
         _check_multipliers(step, c["multiplier"], c["shift"])
         if bound > LIMIT:
             _refuse(step, bound, "|bias| + sum |w| * max|x - x_zp|")
@@ -103,4 +114,5 @@ def step_bound(program: Program, step: Step) -> int:
 
 def check_program(program: Program) -> dict[str, Any]:
     """Bound every step; returns {step name: bound} for the report."""
-    return {s.name: step_bound(program, s) for s in program.steps}
+    ranges = value_ranges(program)
+    return {s.name: step_bound(program, s, ranges) for s in program.steps}
