@@ -86,3 +86,13 @@ def test_instruction_count_from_systick(tmp_path, iterations):
     hi, lo = res.stdout.decode().split()[1:3]
     instructions = ((int(hi) << 32) | int(lo)) * qemu.INSTRUCTIONS_PER_SYSTICK
     assert abs(instructions - 3 * iterations) <= 64
+
+
+def test_fault_exits_99_and_hang_is_killed(tmp_path):
+    elf = build_m55(tmp_path, [FW / "tests/fault.c"], "fault")
+    res = qemu.run(elf, ["fault"], timeout=30)
+    assert not res.timed_out and res.returncode == 99
+    assert res.stdout.decode().startswith("before fault")
+    t0 = time.monotonic()
+    res = qemu.run(elf, ["hang"], timeout=2)
+    assert res.timed_out and time.monotonic() - t0 < 10
