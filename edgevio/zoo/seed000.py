@@ -1,7 +1,8 @@
 """Seed 000: attention-based event-camera VIO for the STM32N6 NPU (Barone et al.).
 
-Input window (B, T=50, C=17): 4 event features (x, y, t, p), 6 IMU (ax, ay, az, gx, gy, gz),
-7 previous pose (px, py, pz, qx, qy, qz, qw), all standard-scaled. Output: 7 values, absolute
+Input window (B, T=50, C=17): 4 event features (x, y, t, p), 6 IMU (gx, gy, gz, ax, ay, az,
+the order of edgevio.data.windows), 7 previous pose (px, py, pz, qx, qy, qz, qw), all
+standard-scaled. Output: 7 values, absolute
 position in metres and a quaternion in xyzw order, normalized with eps = 1e-7 (eq. 1).
 
 Architecture (section III, Table V best config): 1x1-conv embedding 17 -> 32, learned
@@ -11,6 +12,11 @@ kernel 5), BatchNorm, ff_dim 136, global max pooling, 7-layer MLP head
 positional-encoding choice; one block, ff_dim 136 and a learned encoding reproduce the
 paper's figures: 119,809 float weights including BatchNorm statistics = 468.0 KiB
 (paper: ~468 KiB) and ~120.5 KiB as int8 weights + int32 biases (paper: 120.61 KiB).
+
+residual_pose (not in the paper; the MCU variant uses "body"): the network outputs a
+correction of the previous pose read back from its own input by constant convs, instead of
+the absolute pose: "world" adds it to [p, q]; "body" adds it to p and composes q_prev with a
+body-frame increment. Both keep the output absolute and the graph NPU-legal.
 """
 
 from __future__ import annotations
