@@ -1,6 +1,11 @@
-"""Hand-built integer programs with fixed seeds: every step op, for codegen tests, goldens
-and benchmarks, independent of the ONNX lowering. Parameters follow
-edgevio/lower/program.py exactly; multipliers come from arith.quantize_multiplier."""
+"""Models the back end is tested and benchmarked on, all with fixed seeds.
+
+- Hand-built integer programs (allops: every step op; mlp; convnet; random_program: random
+  step geometry), independent of the ONNX lowering. Parameters follow
+  edgevio/lower/program.py exactly; multipliers come from arith.quantize_multiplier.
+- qdq_testmodel / qdq_zoo_model: edgevio.testmodels' torch models and zoo models taken
+  through export and `edgevio quantize` to QDQ ONNX, the way a user's model arrives.
+"""
 
 from __future__ import annotations
 
