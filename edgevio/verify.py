@@ -31,6 +31,7 @@ class FirmwareRun:
     outputs: dict[int, dict[int, bytes]] = field(default_factory=dict)  # vector -> output index -> bytes
     steps: dict[int, dict[int, bytes]] = field(default_factory=dict)    # vector -> step -> bytes
     ticks: int = 0
+    step_ticks: dict[int, int] = field(default_factory=dict)   # --profile
     tick_hz: int = 0
     inferences: int = 0
     done: int = -1
@@ -45,6 +46,8 @@ def parse_output(text: str) -> FirmwareRun:
             data = bytes.fromhex(parts[3]) if len(parts) > 3 else b""
             target = run.outputs if tag == "O" else run.steps
             target.setdefault(int(parts[1]), {})[int(parts[2])] = data
+        elif tag == "P" and len(parts) == 4:
+            run.step_ticks[int(parts[1])] = (int(parts[2]) << 32) | int(parts[3])
         elif tag == "T" and len(parts) == 5:
             run.ticks = (int(parts[1]) << 32) | int(parts[2])
             run.tick_hz, run.inferences = int(parts[3]), int(parts[4])
@@ -138,8 +141,24 @@ def localize(program: Program, build_dir: Path, fw: Path, sim: str, vectors_path
     return None
 
 
+def step_profile(program: Program, run: FirmwareRun, sim: str) -> list[dict[str, Any]]:
+    """Per-step cost per inference: QEMU instructions, or host seconds (includes the hook's
+    two tick reads; the whole-inference figure in timing does not)."""
+    rows = []
+    n = max(run.inferences, 1)
+    for i, step in enumerate(program.steps):
+        t = run.step_ticks.get(i, 0) / n
+        row: dict[str, Any] = {"step": i, "name": step.name, "op": step.op}
+        if sim == "qemu":
+            row["instructions"] = t * qemu.INSTRUCTIONS_PER_SYSTICK
+        else:
+            row["seconds"] = t / run.tick_hz if run.tick_hz else 0.0
+        rows.append(row)
+    return rows
+
+
 def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, sim: str = "host",
-                 sanitize: bool = False) -> dict[str, Any]:
+                 sanitize: bool = False, profile: bool = False) -> dict[str, Any]:
     """Run the firmware, compare every output byte. Returns the report (see keys below)."""
     if sim not in SIMS:
         raise UserError(f"unknown simulator {sim!r} (expected one of {', '.join(SIMS)}).")
@@ -158,7 +177,7 @@ def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, s
             vectors_path = Path(tmp) / "vectors.bin"
             vectors_path.write_bytes(vecfile.encode(program, inputs))
         n = vecfile.count(inputs)
-        run = run_firmware(build_dir, fw, sim, vectors_path)
+        run = run_firmware(build_dir, fw, sim, vectors_path, ["--profile"] if profile else [])
         compared = differing = 0
         first_bad = None
         per_output = {}
@@ -190,4 +209,4 @@ def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, s
     return {"build": str(build_dir), "sim": sim, "target": info.get("target"), "vectors": n,
             "bytes_compared": compared, "bytes_differing": differing, "outputs": per_output,
             "first_mismatch": where, "first_mismatching_vector": first_bad, "timing": timing, "memory": mem,
-            "ok": differing == 0}
+            "profile": step_profile(program, run, sim) if profile else None, "ok": differing == 0}

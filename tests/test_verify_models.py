@@ -113,3 +113,15 @@ def test_single_rounding_lowering(builds, tmp_path):
     single = fileio.read_npz(tmp_path / "b" / "expected.npz")
     double = fileio.read_npz(Path(builds["residual_add"]) / "expected.npz")
     assert any((single[k] != double[k]).any() for k in single)
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_per_step_profile_adds_up(builds):
+    r = verify_build(builds["gated_temporal"], sim="qemu", profile=True)
+    steps = r["profile"]
+    assert [p["step"] for p in steps] == list(range(len(steps))) and all(p["instructions"] > 0 for p in steps)
+    total = r["timing"]["instructions_per_inference"]
+    assert abs(sum(p["instructions"] for p in steps) - total) < 0.02 * total
+    convs = [p["instructions"] for p in steps if p["op"] == "conv"]
+    assert max(convs) > 10 * min(p["instructions"] for p in steps if p["op"] == "fc")

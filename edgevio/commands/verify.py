@@ -25,12 +25,13 @@ def _mismatch_sentence(w: dict) -> str:
 @click.option("--sim", type=click.Choice(SIMS), default="host", show_default=True,
               help="host: gcc binary; qemu: Cortex-M55 ELF in QEMU mps3-an547.")
 @click.option("--sanitize", is_flag=True, help="Host only: run the ASan/UBSan build.")
+@click.option("--profile", is_flag=True, help="Also time every step (QEMU: instructions per inference).")
 @click.option("--placement/--no-placement", default=True, show_default=True,
               help="Print the arena placement of every tensor.")
 @json_option
-def command(build_dir, inputs, sim, sanitize, placement, json_path):
+def command(build_dir, inputs, sim, sanitize, profile, placement, json_path):
     """Run BUILD_DIR's firmware and compare every output byte with the reference interpreter."""
-    r = verify_build(build_dir, inputs, sim, sanitize)
+    r = verify_build(build_dir, inputs, sim, sanitize, profile)
     mem = r["memory"]
     click.echo(f"verify {build_dir} --sim {sim}: {r['vectors']} vectors, {r['bytes_compared']} bytes compared, "
                f"{r['bytes_differing']} bytes differing")
@@ -41,6 +42,13 @@ def command(build_dir, inputs, sim, sanitize, placement, json_path):
         click.echo(f"{t['seconds_per_inference'] * 1e6:.1f} us per inference on the host")
     click.echo(f"memory: weights {mem['weights_bytes']} B, arena {mem['arena_bytes']} B, liveness lower bound "
                f"{mem['liveness_lower_bound']} B (x{mem['arena_over_bound']}), I/O {sum(mem['io_bytes'].values())} B")
+    if r["profile"]:
+        key = "instructions" if sim == "qemu" else "seconds"
+        total = sum(p[key] for p in r["profile"]) or 1.0
+        click.echo(f"per step ({'instructions' if sim == 'qemu' else 'us'} per inference):")
+        for p in r["profile"]:
+            v = p[key] if sim == "qemu" else p[key] * 1e6
+            click.echo(f"  {p['step']:>4} {p['op']:<10} {v:>12.0f} {100 * p[key] / total:5.1f}%  {p['name']}")
     if placement:
         for p in mem["placement"]:
             reuse = f" reuses {p['reuses']}" if p["reuses"] else ""

@@ -20,6 +20,12 @@ static inline int64_t ev_asr64(int64_t v, int n)
     return v >= 0 ? (v >> n) : ~((~v) >> n);
 }
 
+/* floor(v / 2^n) for int32, 0 <= n <= 31. */
+static inline int32_t ev_asr32(int32_t v, int n)
+{
+    return v >= 0 ? (v >> n) : ~((~v) >> n);
+}
+
 static inline int32_t ev_sat32(int64_t v)
 {
     return v > INT32_MAX ? INT32_MAX : (v < INT32_MIN ? INT32_MIN : (int32_t)v);
@@ -35,35 +41,39 @@ static inline int8_t ev_clamp8(int32_t v, int32_t lo, int32_t hi)
     return (int8_t)(v > hi ? hi : (v < lo ? lo : v));
 }
 
-/* gemmlowp SaturatingRoundingDoublingHighMul; C99 '/' truncates toward zero as TFLite needs. */
+/* gemmlowp SaturatingRoundingDoublingHighMul: (a*b + nudge) / 2^31 with C's truncating
+ * division, written as shifts of the magnitude (|a*b + nudge| < 2^62, so -v is safe). */
 static inline int32_t ev_srdhm(int32_t a, int32_t b)
 {
-    int64_t ab, nudge;
+    int64_t v;
     if (a == INT32_MIN && b == INT32_MIN) {
         return INT32_MAX;
     }
-    ab = (int64_t)a * (int64_t)b;
-    nudge = ab >= 0 ? ((int64_t)1 << 30) : (1 - ((int64_t)1 << 30));
-    return (int32_t)((ab + nudge) / ((int64_t)1 << 31));
+    v = (int64_t)a * (int64_t)b;
+    if (v >= 0) {
+        return (int32_t)((v + ((int64_t)1 << 30)) >> 31);
+    }
+    v = ((int64_t)1 << 30) - 1 - v; /* -(v + 1 - 2^30) >= 0 */
+    return (int32_t)-(v >> 31);
 }
 
-/* RoundingDivideByPOT: x / 2^e rounded half away from zero, 0 <= e <= 31. */
+/* RoundingDivideByPOT: x / 2^e rounded half away from zero, 0 <= e <= 31, all in int32. */
 static inline int32_t ev_rdbpot(int32_t x, int e)
 {
-    const int64_t mask = ((int64_t)1 << e) - 1;
-    const int64_t rem = (int64_t)x & mask;
-    const int64_t thr = (mask >> 1) + (x < 0 ? 1 : 0);
-    return (int32_t)(ev_asr64((int64_t)x, e) + (rem > thr ? 1 : 0));
+    const int32_t mask = (int32_t)(((uint32_t)1 << e) - 1u);
+    const int32_t rem = x & mask;
+    const int32_t thr = (mask >> 1) + (x < 0 ? 1 : 0);
+    return ev_asr32(x, e) + (rem > thr ? 1 : 0);
 }
 
 /* "double" rounding: RDBPOT(SRDHM(sat32(x << max(s,0)), M), max(-s,0)). */
 static inline int32_t ev_requant_double(int64_t x, int32_t m, int32_t s)
 {
-    const int left = s > 0 ? (int)s : 0;
-    const int right = s > 0 ? 0 : (int)-s;
-    /* multiplying by 2^left instead of shifting keeps negative x well defined */
-    const int32_t xs = ev_sat32(x * ((int64_t)1 << left));
-    return ev_rdbpot(ev_srdhm(xs, m), right);
+    if (s > 0) {
+        /* multiplying by 2^s instead of shifting keeps negative x well defined */
+        return ev_rdbpot(ev_srdhm(ev_sat32(x * ((int64_t)1 << s)), m), 0);
+    }
+    return ev_rdbpot(ev_srdhm(ev_sat32(x), m), (int)-s);
 }
 
 /* "single" rounding: sat32((x * M + 2^(t-1)) >> t), t = 31 - s, floor shift as numpy's >>. */
