@@ -105,7 +105,7 @@ def test_cli_train_from_a_directory(tmp_path):
 
 @pytest.mark.parametrize("args,needle", [
     (["train", "nope", "-o", "{tmp}/x.pt"], "unknown zoo model"),
-    (["train", "seed003_mcu", "-o", "{tmp}/x.pt"], "no training task"),
+    (["train", "seed001_vsvio_mcu", "-o", "{tmp}/x.pt"], "no training task"),
     (["train", "seed000_csa_mcu", "--resume", "-o", "{tmp}/x.pt"], "does not exist"),
     (["train", "seed000_csa_mcu", "--data", "{tmp}/nodir", "-o", "{tmp}/x.pt"], "neither 'synthetic' nor a directory"),
     (["train", "seed000_csa_mcu", "--data", "{tmp}/bad", "-o", "{tmp}/x.pt"], "lacks the array 'pose'"),
@@ -140,3 +140,23 @@ def test_cli_bad_model_arg_exits_2(tmp_path, arg, needle):
     r = CliRunner().invoke(cli, ["train", "seed000_csa_mcu", "-o", str(tmp_path / "x.pt"), "--model-arg", arg,
                                  "--num-sequences", "1", "--duration", "4", "--quiet"])
     assert r.exit_code == 2 and needle in r.output
+
+
+def test_rollpitch_training_lowers_the_loss_and_reports_seed003_metrics(tmp_path):
+    cfg = dict(num_sequences=3, val_sequences=1, batch_size=32, threads=1, epochs=30)
+    first = train("seed003_mcu", tmp_path / "a.pt", TrainConfig(**cfg, max_steps=1), progress=False)
+    later = train("seed003_mcu", tmp_path / "b.pt", TrainConfig(**cfg, max_steps=80), progress=False)
+    assert first["task"] == "rollpitch" and later["val_loss"] < 0.7 * first["val_loss"]
+    r = CliRunner().invoke(cli, ["export", str(tmp_path / "b.pt"), "-o", str(tmp_path / "b.onnx")])
+    assert r.exit_code == 0, r.output
+
+
+@pytest.mark.parametrize("name", ["seed002_io", "seed004_io_lstm"])
+def test_imu_odometry_models_train_and_export(tmp_path, name):
+    ck = tmp_path / "io.pt"
+    r = CliRunner().invoke(cli, ["train", name, "-o", str(ck), "--num-sequences", "1", "--duration", "6",
+                                 "--eval-sequences", "1", "--max-steps", "3", "--batch-size", "16",
+                                 "--threads", "1", "--quiet"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(ck)["task"] in ("io6", "io7")
+    assert ex.export(str(ck), tmp_path / "io.onnx")["max_abs_diff"] <= 1e-4

@@ -46,7 +46,7 @@ def _parse_model_args(items: tuple[str, ...]) -> dict:
 @click.option("--noise-angle", default=2.0, show_default=True, type=click.FloatRange(min=0),
               help="Std (deg) of the noise on the previous-orientation input.")
 @click.option("--num-sequences", default=28, show_default=True, type=click.IntRange(min=1),
-              help="Synthetic training sequences (20 s each).")
+              help="Synthetic training sequences (20 s each; for seed003_* models, 64 horizon pairs each).")
 @click.option("--duration", default=20.0, show_default=True, type=click.FloatRange(min=1.0),
               help="Length (s) of each synthetic sequence.")
 @click.option("--eval-sequences", default=7, show_default=True, type=click.IntRange(min=0),
@@ -61,7 +61,9 @@ def _parse_model_args(items: tuple[str, ...]) -> dict:
 @json_option
 def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule, alpha, beta, noise_pos, noise_angle,
             num_sequences, duration, eval_sequences, checkpoint_every, max_steps, threads, model_args, quiet, json_path) -> None:
-    """Train zoo MODEL (seed000_*) with seed 000's loss (eq. 5) and previous-pose noise.
+    """Train zoo MODEL on its paper's loss: seed000_* (eq. 5, previous-pose noise; data
+    'window'/'pose'), seed002_io / seed004_io_lstm (IMU odometry; 'imu'/'pose'), seed003_*
+    (roll/pitch MSE; 'images'/'roll_pitch'). `edgevio zoo NAME` shows a model's task.
 
     Checkpoints (model name, kwargs, weights, optimizer, scaler, RNG, counters) are written
     atomically every --checkpoint-every steps and after each epoch; `edgevio export ckpt.pt`
@@ -78,15 +80,18 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule,
     click.echo(f"trained {model}: {report['steps']} steps, {report['epochs_done']} epochs in {report['seconds']} s "
                f"-> {output}")
     click.echo(f"  data: {report['data']}")
-    click.echo(f"  validation: loss {report['val_loss']:.4f}, position MSE {report['val_pos_mse']:.5f} m^2, "
-               f"rotation {report['val_rot_rad']:.4f} rad (teacher-forced)")
-    if report["config"]["data"] == "synthetic" and eval_sequences > 0:
+    parts = ", ".join(f"{k} {v:.5g}" for k, v in report["val_parts"].items())
+    click.echo(f"  validation: loss {report['val_loss']:.5g} ({parts})")
+    synthetic = report["config"]["data"] == "synthetic" and eval_sequences > 0
+    if synthetic and report["task"] == "rollpitch":
+        _report_attitude(report, output)
+    if synthetic and report["task"] == "pose7":
         # The same held-out sequences as validation, now rolled out auto-regressively.
         import numpy as np
 
         from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
         from edgevio.train.evaluate import evaluate_pose7
-        from edgevio.train.pose7 import synthetic_heldout
+        from edgevio.train.heldout import synthetic_heldout
 
         ckpt = load_checkpoint(output)
         net = model_from_checkpoint(ckpt, output)
@@ -100,3 +105,24 @@ def command(model, data, output, epochs, seed, resume, batch_size, lr, schedule,
                    f"IMU dead reckoning ATE {d['ate_rmse_m']:.3f} m (aligned {d['ate_rmse_aligned_m']:.3f}), "
                    f"ARE {d['are_rmse_deg']:.2f} deg")
     emit_json(json_path, report)
+
+
+def _report_attitude(report: dict, output: str) -> None:
+    """Seed 003's metrics (MAE / RMSE / STD of roll and pitch, deg) on the held-out pairs."""
+    import numpy as np
+
+    from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from edgevio.train.evaluate import evaluate_rollpitch
+    from edgevio.train.heldout import HELDOUT_SEED_OFFSET
+    from edgevio.train.loop import TrainConfig
+    from edgevio.train.tasks import TASKS
+
+    ckpt = load_checkpoint(output)
+    net = model_from_checkpoint(ckpt, output)
+    cfg = TrainConfig(**report["config"])
+    x, y = TASKS["rollpitch"].synthetic(net, cfg, cfg.seed + HELDOUT_SEED_OFFSET, cfg.val_sequences)
+    ev = evaluate_rollpitch(net, x, y, np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
+    report["evaluation"] = ev
+    click.echo(f"  held-out pairs ({len(y)}): roll MAE {ev['roll']['mae_deg']:.2f} / RMSE {ev['roll']['rmse_deg']:.2f} / "
+               f"STD {ev['roll']['std_deg']:.2f} deg; pitch MAE {ev['pitch']['mae_deg']:.2f} / "
+               f"RMSE {ev['pitch']['rmse_deg']:.2f} / STD {ev['pitch']['std_deg']:.2f} deg")

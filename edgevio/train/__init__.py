@@ -2,7 +2,8 @@
 
     losses      seed 000 eqs. 1-5, seed 001 eqs. 3-5, a correct cosine quaternion loss, seed 003
     noise       perturbation of the previous-pose input channels (exposure bias)
-    pose7       seed-000 training data: synthetic sequences or train.npz/val.npz
+    tasks       per-task data (synthetic or .npz directories), batch preparation and loss
+    heldout     the held-out synthetic sequences
     loop        `train()`: seeded, resumable, atomic periodic checkpoints
     checkpoint  the .pt format `edgevio export` reads
     evaluate    auto-regressive rollout vs IMU dead reckoning (ATE / ARE RMSE)

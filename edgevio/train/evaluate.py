@@ -1,4 +1,4 @@
-"""Held-out trajectory accuracy of a seed-000 model: auto-regressive rollout vs dead reckoning.
+"""Held-out accuracy: seed-000 auto-regressive rollout vs dead reckoning; seed-003 attitude.
 
 Rollout: each sequence starts from its true initial pose; every later window gets the
 model's own previous (normalized) output in its pose channels, as on the device. The
@@ -94,3 +94,21 @@ def evaluate_pose7(model, dataset: dict, mean: np.ndarray, scale: np.ndarray, ra
         return {k: float(np.mean([p[who][k] for p in per_seq])) for k in keys}
 
     return {"sequences": per_seq, "model": mean_of("model"), "dead_reckoning": mean_of("dead_reckoning")}
+
+
+def evaluate_rollpitch(model, images: np.ndarray, targets_deg: np.ndarray, mean: np.ndarray,
+                       scale: np.ndarray, batch: int = 256) -> dict[str, Any]:
+    """Seed 003's MAE / RMSE / STD of roll and pitch (deg) over (N, 3, H, 2W) image pairs."""
+    import torch
+
+    from edgevio.metrics.attitude import attitude_metrics
+
+    model.eval()
+    m = torch.tensor(mean, dtype=torch.float32)
+    sc = torch.tensor(scale, dtype=torch.float32)
+    est = []
+    with torch.no_grad():
+        for i in range(0, len(images), batch):
+            roll, pitch = model((torch.from_numpy(images[i:i + batch]) - m) / sc)
+            est.append(torch.cat([roll, pitch], dim=1).numpy())
+    return attitude_metrics(targets_deg, np.concatenate(est))

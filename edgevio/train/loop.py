@@ -51,7 +51,7 @@ def _epoch_order(seed: int, epoch: int, n: int):
 
 def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool = False,
           progress: bool = True, model_kwargs: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Train zoo model `model_name` (task pose7) and write checkpoints to `output`.
+    """Train zoo model `model_name` on its task (edgevio.train.tasks); checkpoints to `output`.
 
     model_kwargs override the zoo entry's constructor arguments; the checkpoint records the
     merged set, so export rebuilds the same architecture.
@@ -60,15 +60,14 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
 
     from edgevio import zoo
     from edgevio.data.windows import StandardScaler
-    from edgevio.train.losses import seed000_loss
-    from edgevio.train.noise import perturb_windows
-    from edgevio.train.pose7 import load_pose_windows
+    from edgevio.train.tasks import TASKS
 
     output = Path(output)
     e = zoo.entry(model_name)
-    if e.task != "pose7":
-        raise UserError(f"edgevio train supports the seed-000 pose models (task pose7); "
-                        f"{model_name} has no training task here.")
+    if e.task not in TASKS:
+        trainable = ", ".join(n for n in zoo.names() if zoo.entry(n).task in TASKS)
+        raise UserError(f"{model_name} has no training task in edgevio train (trainable: {trainable}).")
+    task = TASKS[e.task]
     torch.set_num_threads(config.threads)
     state: dict[str, Any] = {"epoch": 0, "batch": 0, "step": 0, "history": []}
     ckpt = None
@@ -89,14 +88,13 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
     else:
         kwargs = {**e.kwargs, **(model_kwargs or {})}
         model = zoo.get(model_name, init_seed=config.seed, **kwargs)
-    seq_len = model.seq_len
-    data = load_pose_windows(config.data, config.seed, seq_len, config.num_sequences, config.val_sequences,
-                             config.duration_s)
+    data = task.load(config.data, model, config)
     if ckpt is not None:
         scaler = StandardScaler(np.asarray(ckpt["scaler"]["mean"]), np.asarray(ckpt["scaler"]["scale"]))
     else:
-        scaler = StandardScaler().fit(data.train_x)
-    model.set_input_scaler(scaler.mean, scaler.scale)
+        scaler = task.fit_scaler(data.train_x)
+    if hasattr(model, "set_input_scaler"):
+        model.set_input_scaler(scaler.mean, scaler.scale)
     mean = torch.tensor(scaler.mean, dtype=torch.float32)
     scale = torch.tensor(scaler.scale, dtype=torch.float32)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
@@ -107,7 +105,7 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
         torch.manual_seed(config.seed)
 
     train_x, train_y = torch.from_numpy(data.train_x), torch.from_numpy(data.train_y)
-    val_x = (torch.from_numpy(data.val_x) - mean) / scale
+    val_x = task.scale(torch.from_numpy(data.val_x), mean, scale)
     val_y = torch.from_numpy(data.val_y)
     n = len(train_x)
     per_epoch = math.ceil(n / config.batch_size)
@@ -120,12 +118,12 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
             "model": model_name, "kwargs": kwargs, "state_dict": model.state_dict(),
             "optimizer": opt.state_dict(), "torch_rng": torch.get_rng_state(),
             "scaler": {"mean": [float(v) for v in scaler.mean], "scale": [float(v) for v in scaler.scale]},
-            "config": asdict(config), "data": data.description, **state})
+            "config": asdict(config), "data": data.description, "task": task.name, **state})
 
     def val_loss() -> tuple[float, dict]:
         model.eval()
         with torch.no_grad():
-            loss, parts = seed000_loss(model.forward_raw(val_x), val_y, config.alpha, config.beta)
+            loss, parts = task.loss(model, val_x, val_y, config)
         model.train()
         return float(loss), parts
 
@@ -147,9 +145,8 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
                 for group in opt.param_groups:
                     group["lr"] = config.lr * 0.5 * (1.0 + math.cos(math.pi * min(state["step"], planned) / planned))
             g = torch.Generator().manual_seed(config.seed * 1_000_003 + state["step"])
-            x = perturb_windows(train_x[idx], config.noise_pos_m, config.noise_angle_deg, g)
-            x = (x - mean) / scale
-            loss, _ = seed000_loss(model.forward_raw(x), train_y[idx], config.alpha, config.beta)
+            x = task.prepare(train_x[idx], config, g, mean, scale)
+            loss, _ = task.loss(model, x, train_y[idx], config)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
@@ -165,7 +162,7 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
             vl, parts = val_loss()
             state["history"].append({"epoch": state["epoch"], "step": state["step"],
                                      "train_loss": float(np.mean(epoch_losses)) if epoch_losses else None,
-                                     "val_loss": vl, "val_pos_mse": parts["pos"], "val_rot_rad": parts["rot"]})
+                                     "val_loss": vl, "val_parts": parts})
             state["epoch"] += 1
             state["batch"] = 0
             save()
@@ -174,5 +171,4 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
     vl, parts = val_loss()
     return {"model": model_name, "output": str(output), "data": data.description, "steps": state["step"],
             "epochs_done": state["epoch"], "seconds": round(time.time() - t0, 1), "last_batch_loss": last_loss,
-            "val_loss": vl, "val_pos_mse": parts["pos"], "val_rot_rad": parts["rot"],
-            "history": state["history"], "config": asdict(config)}
+            "task": task.name, "val_loss": vl, "val_parts": parts, "history": state["history"], "config": asdict(config)}
