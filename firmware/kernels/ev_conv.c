@@ -4,7 +4,8 @@
  * innermost loop over a tile of output columns (contiguous input when stride_w = 1), with
  * int32 accumulators in a small stack tile, so compilers can unroll/vectorize it; the
  * summation order differs from the reference's but every partial sum is bounded below
- * 2^31 at compile time (edgevio/codegen/safety.py), so the result is the same integer. */
+ * 2^31 at compile time (edgevio/codegen/safety.py), so the result is the same integer.
+ * Pointwise convolutions, the most common layer, take a register-blocked path. */
 #include "edgevio_kernels.h"
 
 #define EV_CONV_TILE 64
@@ -18,6 +19,54 @@ static void ev_valid_cols(int32_t off, int32_t stride, int32_t n_in, int32_t n_o
     *hi = b < n_out ? b : n_out;
 }
 
+static int8_t ev_conv_out(const ev_conv_params *p, int32_t acc, int32_t m, int32_t s)
+{
+    return ev_clamp8(ev_requant(acc, m, s, p->rounding) + p->y_zp, p->act_min, p->act_max);
+}
+
+/* Pointwise (1x1, stride 1, no padding, one group): per position, four output channels at a
+ * time with accumulators in registers, input channels innermost. */
+static void ev_conv_1x1(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+                        const int32_t *mult, const int32_t *shift, int8_t *y)
+{
+    const int32_t hw = p->h_in * p->w_in;
+    const int32_t c_in = p->c_in;
+    const int32_t x_zp = p->x_zp;
+    int32_t co, q, ci;
+    for (co = 0; co + 4 <= p->c_out; co += 4) {
+        const int8_t *w0 = w + co * c_in;
+        const int8_t *w1 = w0 + c_in;
+        const int8_t *w2 = w1 + c_in;
+        const int8_t *w3 = w2 + c_in;
+        const int32_t b0 = bias ? bias[co] : 0, b1 = bias ? bias[co + 1] : 0;
+        const int32_t b2 = bias ? bias[co + 2] : 0, b3 = bias ? bias[co + 3] : 0;
+        for (q = 0; q < hw; ++q) {
+            int32_t a0 = b0, a1 = b1, a2 = b2, a3 = b3;
+            for (ci = 0; ci < c_in; ++ci) {
+                const int32_t xv = (int32_t)x[ci * hw + q] - x_zp;
+                a0 += xv * w0[ci];
+                a1 += xv * w1[ci];
+                a2 += xv * w2[ci];
+                a3 += xv * w3[ci];
+            }
+            y[co * hw + q] = ev_conv_out(p, a0, mult[co], shift[co]);
+            y[(co + 1) * hw + q] = ev_conv_out(p, a1, mult[co + 1], shift[co + 1]);
+            y[(co + 2) * hw + q] = ev_conv_out(p, a2, mult[co + 2], shift[co + 2]);
+            y[(co + 3) * hw + q] = ev_conv_out(p, a3, mult[co + 3], shift[co + 3]);
+        }
+    }
+    for (; co < p->c_out; ++co) {
+        const int8_t *wc = w + co * c_in;
+        for (q = 0; q < hw; ++q) {
+            int32_t a = bias ? bias[co] : 0;
+            for (ci = 0; ci < c_in; ++ci) {
+                a += ((int32_t)x[ci * hw + q] - x_zp) * wc[ci];
+            }
+            y[co * hw + q] = ev_conv_out(p, a, mult[co], shift[co]);
+        }
+    }
+}
+
 void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
              const int32_t *mult, const int32_t *shift, int8_t *y)
 {
@@ -29,6 +78,11 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
     const int32_t sw = p->stride_w;
     int32_t acc[EV_CONV_TILE];
     int32_t co, oh, t0, ci, ky, kx, j;
+    if (p->kh == 1 && p->kw == 1 && p->stride_h == 1 && p->stride_w == 1 && p->pad_t == 0 && p->pad_l == 0 &&
+        p->groups == 1 && p->h_out == p->h_in && p->w_out == p->w_in) {
+        ev_conv_1x1(p, x, w, bias, mult, shift, y);
+        return;
+    }
     for (co = 0; co < p->c_out; ++co) {
         const int8_t *xg = x + (co / cog) * cg * hw_in;
         const int8_t *wc = w + co * cg * ksz;
@@ -64,8 +118,7 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
                     }
                 }
                 for (j = 0; j < tn; ++j) {
-                    yc[oh * p->w_out + t0 + j] =
-                        ev_clamp8(ev_requant(acc[j], mult[co], shift[co], p->rounding) + p->y_zp, p->act_min, p->act_max);
+                    yc[oh * p->w_out + t0 + j] = ev_conv_out(p, acc[j], mult[co], shift[co]);
                 }
             }
         }
