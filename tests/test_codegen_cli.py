@@ -173,3 +173,15 @@ def test_bound_uses_producer_clamp():
     b = np.abs(p.consts["dw.bias"].astype(np.int64))
     assert check_program(p)["dw"] == int((b + w * max(abs(100 - zp), abs(120 - zp))).max())
     assert check_program(p)["dw"] < step_bound(p, dw)  # without ranges: the full int8 range
+
+
+def test_add_with_rescaled_sum_past_int32_refused():
+    from edgevio.codegen.safety import check_program
+    from edgevio.errors import UserError
+
+    p = testmodels.convnet()
+    add = next(s for s in p.steps if s.op == "add")
+    check_program(p)
+    add.params["a_mult"], add.params["a_shift"] = 2**31 - 1, 11  # rescales a by ~2^11: far past int32
+    with pytest.raises(UserError, match="residual.*rescaled"):
+        check_program(p)

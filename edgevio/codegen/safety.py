@@ -16,6 +16,7 @@ import numpy as np
 
 from edgevio.errors import UserError
 from edgevio.lower.program import Program, Step
+from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
 
 LIMIT = 2**31 - 1
 
@@ -77,7 +78,12 @@ def step_bound(program: Program, step: Step, ranges: dict[str, tuple[int, int]] 
             _check_multipliers(step, p[m], p[s])
         if bound > LIMIT:
             _refuse(step, bound, "(x - zp) << left_shift")
-        return bound
+        # the rescaled operands are summed in int32 (TFLite) before the output requantization
+        total = sum(int(abs(requant(_xmax(p[zp]) << ls, p[m], p[s], program.rounding)))
+                    for zp, m, s in (("a_zp", "a_mult", "a_shift"), ("b_zp", "b_mult", "b_shift")))
+        if total > LIMIT:
+            _refuse(step, total, "|a rescaled| + |b rescaled|")
+        return max(bound, total)
     ls = int(p.get("left_shift", 0))
     if op == "mul":
         _check_multipliers(step, p["y_mult"], p["y_shift"])
