@@ -3,8 +3,9 @@
  * TFLite-Micro / CMSIS-NN requantization in two named rounding modes ("double", the
  * default, and "single"). Portable C99: no right shift of a negative value (that is
  * implementation-defined), no left shift of a negative value (undefined), no float.
- * Preconditions (guaranteed by the compile-time accumulator bounds): |x| < 2^32 for
- * ev_requant, shift in [-31, 30], M in [0, 2^31).
+ * Preconditions (proved per step at compile time, edgevio/codegen/safety.py): shift in
+ * [-31, 30], M in [0, 2^31), |x| < 2^31 for ev_requant (the double form stays exact up to
+ * |x| < 2^32; the single form's x * M must not overflow int64).
  */
 #ifndef EDGEVIO_ARITH_H
 #define EDGEVIO_ARITH_H
