@@ -29,8 +29,8 @@ def _parse_model_args(items: tuple[str, ...]) -> dict:
 @click.command("train")
 @click.argument("model")
 @click.option("--data", default="synthetic", show_default=True,
-              help="'synthetic' (generated sequences) or a directory with train.npz [val.npz] "
-                   "holding arrays 'window' (N,50,17) and 'pose' (N,7).")
+              help="'synthetic' (generated data) or a directory with train.npz [val.npz] holding "
+                   "one array per model input plus the target, e.g. 'window' (N,50,17) and 'pose' (N,7).")
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="Checkpoint (.pt) to write.")
 @click.option("--epochs", default=20, show_default=True, type=click.IntRange(min=1))
 @click.option("--seed", default=0, show_default=True, type=int, help="Seeds init, data, batch order and noise.")

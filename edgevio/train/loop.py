@@ -23,7 +23,7 @@ from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint, sav
 @dataclass
 class TrainConfig:
     data: str = "synthetic"
-    epochs: int = 30
+    epochs: int = 20
     seed: int = 0
     batch_size: int = 128          # seed 000 Table V
     lr: float = 1e-3               # initial; Table V tested 5e-4 / 1e-3 / 5e-3 (Adam)
@@ -31,8 +31,8 @@ class TrainConfig:
     weight_decay: float = 1e-5     # Table V
     alpha: float = 3.0             # eq. 5 weights, from Table V's tested ranges: position MSE in
     beta: float = 1.0              # m^2 is tiny next to the angle in rad, so alpha at its maximum
-    noise_pos_m: float = 0.01      # previous-pose noise (Table V tested 0.01 / 0.05 / 0.1 m)
-    noise_angle_deg: float = 0.5   # and 0.5 / 2 / 4 / 6 deg
+    noise_pos_m: float = 0.05      # previous-pose noise (Table V tested 0.01 / 0.05 / 0.1 m)
+    noise_angle_deg: float = 2.0   # and 0.5 / 2 / 4 / 6 deg
     num_sequences: int = 28        # synthetic training sequences (20 s each, 4 of each shape)
     val_sequences: int = 7
     duration_s: float = 20.0       # length of each synthetic sequence
