@@ -6,6 +6,9 @@ PIP     = $(PY) -m pip
 EDGEVIO = $(VENV)/bin/edgevio
 STAMP   = $(VENV)/.installed
 DEMO   ?= build/demo
+MODEL  ?=
+TARGET ?= host
+BUILD  ?= build/firmware
 
 .PHONY: setup test test-quick demo bench firmware clean
 
@@ -29,6 +32,12 @@ demo: $(STAMP)
 
 bench: $(STAMP)
 	$(PY) -m bench.run
+
+# make firmware MODEL=model.q.onnx TARGET=host|cortex-m55|stm32n6-npu [BUILD=dir]
+firmware: $(STAMP)
+	@test -n "$(MODEL)" || { echo "usage: make firmware MODEL=model.q.onnx [TARGET=$(TARGET)] [BUILD=$(BUILD)]"; exit 2; }
+	$(EDGEVIO) compile $(MODEL) --target $(TARGET) -o $(BUILD)
+	$(MAKE) -C $(BUILD) firmware
 
 clean:
 	rm -rf build .pytest_cache

@@ -1,0 +1,174 @@
+"""`make demo`: the longest end-to-end chain edgevio has, on its embedded default.
+
+Seed 000's MCU model (CSA transformer VIO), trained on synthetic trajectories, exported,
+quantized with a calibration set of training windows, run auto-regressively in int8 with
+the integer reference on held-out trajectories (ATE/ARE against float and IMU dead
+reckoning, via `edgevio evaluate`), compiled to C, built for the host and a Cortex-M55,
+and verified byte for byte on both (QEMU mps3-an547 when installed). Every stage is the
+real CLI command, printed before it runs.
+
+    python -m edgevio.demo [BUILD_DIR] [--quick]
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import shutil
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from edgevio import fileio
+
+MODEL = "seed000_csa_mcu"
+HELD_OUT_SEED = 1000
+
+
+def sh(args: list[str], log: list) -> None:
+    cmd = [str(a) for a in args]
+    shown = " ".join(shlex.quote(c) for c in cmd)
+    print(f"\n$ {shown}", flush=True)
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd)
+    log.append({"command": shown, "seconds": round(time.perf_counter() - t0, 1), "exit": res.returncode})
+    if res.returncode != 0:
+        print(f"demo: step failed with exit code {res.returncode}: {shown}", file=sys.stderr)
+        sys.exit(res.returncode)
+
+
+def edgevio(*args) -> list[str]:
+    return [sys.executable, "-m", "edgevio.cli", *map(str, args)]
+
+
+def rollout_with(predict_raw, windows, sequence_ids, mean, scale) -> np.ndarray:
+    """Auto-regressive rollout as on the device: each window's pose channels get the
+    previous prediction (unit quaternion), windows are standardized, `predict_raw` maps
+    (B, T, 17) float32 to raw (B, 7)."""
+    from edgevio.zoo.postprocess import normalize_pose_np
+
+    preds = np.empty((len(windows), 7))
+    seqs = [np.flatnonzero(sequence_ids == s) for s in np.unique(sequence_ids)]
+    prev = {i: windows[ix[0], -1, -7:].astype(np.float64) for i, ix in enumerate(seqs)}
+    for k in range(max(len(ix) for ix in seqs)):
+        active = [i for i, ix in enumerate(seqs) if k < len(ix)]
+        rows = np.array([seqs[i][k] for i in active])
+        x = windows[rows].astype(np.float64)
+        x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
+        out = normalize_pose_np(predict_raw(((x - mean) / scale).astype(np.float32)))
+        preds[rows] = out
+        for j, i in enumerate(active):
+            prev[i] = out[j]
+    return preds
+
+
+def main(argv: list[str]) -> int:
+    quick = "--quick" in argv
+    args = [a for a in argv if not a.startswith("--")]
+    build = Path(args[0] if args else "build/demo")
+    build.mkdir(parents=True, exist_ok=True)
+    log: list = []
+    t_start = time.perf_counter()
+    epochs, n_train = (3, 8) if quick else (12, 24)
+
+    print(f"edgevio demo: {MODEL} from PyTorch to verified int8 firmware, in {build}/")
+    sh(edgevio("zoo", MODEL), log)
+    sh(edgevio("train", MODEL, "--data", "synthetic", "-o", build / "ckpt.pt", "--epochs", epochs,
+               "--num-sequences", n_train, "--eval-sequences", 3, "--quiet", "--json", build / "train.json"), log)
+    sh(edgevio("export", build / "ckpt.pt", "-o", build / "model.onnx", "--json", build / "export.json"), log)
+
+    # Calibration windows come from training trajectories; evaluation from unseen ones.
+    from edgevio.data.windows import seed000_dataset, windows_to_trajectory
+    from edgevio.data.loaders import write_tum_trajectory
+
+    ckpt_scaler = json.loads((build / "export.json").read_text())
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(build / "model.onnx")).metadata_props}
+    scaler = json.loads(meta["edgevio.input_scaler"])
+    mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
+    input_name = ckpt_scaler["inputs"][0]["name"]
+    train = seed000_dataset(num_sequences=n_train, seed=0)
+    pick = np.random.default_rng(0).permutation(len(train["inputs"]))[:512]
+    fileio.write_npz(build / "calib.npz", {input_name: ((train["inputs"][pick] - mean) / scale).astype(np.float32)})
+    held = seed000_dataset(num_sequences=2 if quick else 4, seed=HELD_OUT_SEED)
+    fileio.write_npz(build / "heldout.npz", {input_name: ((held["inputs"] - mean) / scale).astype(np.float32)})
+
+    sh(edgevio("quantize", build / "model.onnx", "--calib", build / "calib.npz", "-o", build / "model.q.onnx",
+               "--json", build / "quantize.json"), log)
+    sh(edgevio("infer", build / "model.q.onnx", "--inputs", build / "heldout.npz", "-o", build / "y_ref.npz"), log)
+    sh(edgevio("infer", build / "model.q.onnx", "--inputs", build / "heldout.npz", "-o", build / "y_ort.npz",
+               "--engine", "ort"), log)
+    y_ref, y_ort = fileio.read_npz(build / "y_ref.npz"), fileio.read_npz(build / "y_ort.npz")
+    k = next(iter(y_ref))
+    agree = float(np.mean(np.isclose(y_ref[k], y_ort[k], rtol=0, atol=1e-7)))
+    print(f"reference interpreter vs onnxruntime on {len(y_ref[k])} held-out windows: {agree:.2%} of outputs identical")
+
+    # Auto-regressive rollouts on the held-out trajectories: float (onnxruntime on the float
+    # model), int8 (the integer reference: what the firmware computes), IMU dead reckoning.
+    from edgevio.infer import run_onnxruntime
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
+    from edgevio.train.evaluate import dead_reckoning
+
+    prog = lower_qdq(build / "model.q.onnx")
+    out_name = next(iter(prog.float_outputs))
+
+    def int8_raw(x):
+        return dequantize_outputs(prog, run_program(prog, quantize_inputs(prog, {input_name: x})))[out_name]
+
+    def float_raw(x):
+        return run_onnxruntime(build / "model.onnx", {input_name: x})[out_name]
+
+    ids, stamps = held["sequence_ids"], held["timestamps"]
+    est = {"int8": rollout_with(int8_raw, held["inputs"], ids, mean, scale),
+           "float": rollout_with(float_raw, held["inputs"], ids, mean, scale)}
+    dr = np.empty_like(est["int8"])
+    for s in np.unique(ids):
+        ix = np.flatnonzero(ids == s)
+        dr[ix] = dead_reckoning(held["inputs"][ix], stamps[ix], held["gt_trajectories"][s], 200.0)
+    est["dead_reckoning"] = dr
+    results = {}
+    s0 = int(np.unique(ids)[0])
+    ix = np.flatnonzero(ids == s0)
+    write_tum_trajectory(build / "gt.tum", windows_to_trajectory(stamps[ix], held["targets"][ix]))
+    for who, poses in est.items():
+        write_tum_trajectory(build / f"{who}.tum", windows_to_trajectory(stamps[ix], poses[ix]))
+        sh(edgevio("evaluate", "--ref", build / "gt.tum", "--est", build / f"{who}.tum", "--align", "none",
+                   "--json", build / f"evaluate_{who}.json"), log)
+        results[who] = json.loads((build / f"evaluate_{who}.json").read_text())
+
+    sh(edgevio("compile", build / "model.q.onnx", "--target", "cortex-m55", "-o", build / "fw",
+               "--inputs", build / "heldout.npz", "--json", build / "compile.json"), log)
+    have_arm = shutil.which("arm-none-eabi-gcc") is not None
+    have_qemu = shutil.which("qemu-system-arm") is not None
+    sh(["make", "-s", "-C", build / "fw", "firmware" if have_arm else "host"], log)
+    sh(edgevio("verify", build / "fw", "--sim", "host", "--no-placement", "--json", build / "verify_host.json"), log)
+    if have_arm and have_qemu:
+        sh(edgevio("verify", build / "fw", "--sim", "qemu", "--profile", "--no-placement", "--json", build / "verify_qemu.json"), log)
+    else:
+        print("\n(skipping the Cortex-M55 run: install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
+
+    q = json.loads((build / "quantize.json").read_text())
+    print("\n== edgevio demo summary ==")
+    print(f"model {MODEL}: int8 output SQNR on calibration {q['output_sqnr_db'][out_name]:.1f} dB, "
+          f"{q['quantized_nodes']}/{q['nodes']} nodes int8")
+    print(f"held-out sequence {s0} ({held['shapes'][s0]}), unaligned, window ends:")
+    for who in ("float", "int8", "dead_reckoning"):
+        r = results[who]
+        print(f"  {who:15s} ATE {r['ate_rmse_m']:.3f} m   ARE {r['are_rmse_deg']:.2f} deg")
+    vh = json.loads((build / "verify_host.json").read_text())
+    print(f"firmware vs reference: {json.dumps({k: vh[k] for k in vh if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (host)")
+    if (build / "verify_qemu.json").exists():
+        vq = json.loads((build / "verify_qemu.json").read_text())
+        print(f"firmware vs reference: {json.dumps({k: vq[k] for k in vq if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (Cortex-M55, QEMU)")
+    print(f"total {time.perf_counter() - t_start:.0f} s; artefacts in {build}/")
+    fileio.write_json(build / "demo.json", {"steps": log, "evaluate": results})
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main(sys.argv[1:]))
