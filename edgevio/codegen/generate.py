@@ -96,10 +96,11 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
     vecs = inputs if inputs is not None else random_vectors(program, n_vectors, seed)
     expected = run_program(program, vecs)
     files["vectors.bin"] = vectors.encode(program, vecs)
-    vb = files["vectors.bin"]
-    vtext = ",\n".join("    " + ", ".join(str(b) for b in vb[i:i + 24]) for i in range(0, len(vb), 24))
-    for tpl, out in (("vectors.h.j2", "vectors.h"), ("vectors.c.j2", "vectors.c")):
-        files[out] = env.get_template(tpl).render(n_bytes=len(vb), text=vtext).encode()
+    if target.board:  # boards without a host file system link the vectors in (~5x the bytes as C)
+        vb = files["vectors.bin"]
+        vtext = ",\n".join("    " + ", ".join(str(b) for b in vb[i:i + 24]) for i in range(0, len(vb), 24))
+        for tpl, out in (("vectors.h.j2", "vectors.h"), ("vectors.c.j2", "vectors.c")):
+            files[out] = env.get_template(tpl).render(n_bytes=len(vb), text=vtext).encode()
     memory = {"weights_bytes": arena.weights_bytes(program), "c_weights_bytes": weight_bytes,
               "io_bytes": arena.io_bytes(program), "regions": regions, **plan.report(program)}
     report = {
