@@ -29,6 +29,13 @@ SAME_QPARAMS = {"MaxPool", "GlobalMaxPool", "ReduceMax", "Reshape", "Flatten", "
 BINARY = {"Add", "Sub", "Mul"}
 FUSABLE_PRODUCERS = {"Conv", "Gemm", "MatMul", "Add", "Sub", "Mul"}
 INT32_MAX = 2**31 - 1
+BIAS_LIMIT = 2.0**30  # a quantized bias is kept below this, leaving headroom for the accumulation
+
+
+def _digest(a: np.ndarray) -> str:
+    import hashlib
+
+    return hashlib.sha1(np.ascontiguousarray(a).tobytes()).hexdigest()[:8]
 
 
 @dataclass
@@ -96,21 +103,27 @@ class QDQBuilder:
         self.nodes: list[onnx.NodeProto] = []
 
     # weights and biases ----------------------------------------------------------------------
-    def quantize_weight(self, name: str, axis: int) -> tuple[str, np.ndarray]:
+    def quantize_weight(self, name: str, axis: int, min_scale: np.ndarray | None = None) -> tuple[str, np.ndarray]:
+        """Symmetric int8 weights. `min_scale` (per channel) keeps the int32 bias representable:
+        a channel of tiny weights next to a large bias gets a coarser weight scale, as
+        onnxruntime's quantizer does, instead of an overflowing bias."""
         w = np.asarray(self.consts[name], dtype=np.float32)
         if self.per_tensor:
             amax = np.array([np.abs(w).max()], dtype=np.float64)
         else:
             amax = np.abs(np.moveaxis(w, axis, 0).reshape(w.shape[axis], -1)).max(axis=1).astype(np.float64)
-        scale = np.where(amax > 0, amax / 127.0, 1.0).astype(np.float32)
-        shape = [1] * w.ndim
-        if not self.per_tensor:
-            shape[axis] = -1
-        q = np.clip(np.rint(w / scale.reshape(shape)), -127, 127).astype(np.int8)
-        qname = name + "_quantized"
-        out = name + "_dequantized"
-        self.new_inits[qname] = q
-        self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int8), None if self.per_tensor else axis, name + "_DequantizeLinear")
+        scale = np.where(amax > 0, amax / 127.0, 1.0)
+        if min_scale is not None:
+            scale = np.maximum(scale, np.max(min_scale) if self.per_tensor else min_scale)
+        scale = scale.astype(np.float32)
+        key = name if min_scale is None else f"{name}_{_digest(scale)}"
+        qname, out = key + "_quantized", key + "_dequantized"
+        if qname not in self.new_inits:  # shared weights are quantized once
+            shape = [1] * w.ndim
+            if not self.per_tensor:
+                shape[axis] = -1
+            self.new_inits[qname] = np.clip(np.rint(w / scale.reshape(shape)), -127, 127).astype(np.int8)
+            self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int8), None if self.per_tensor else axis, key + "_DequantizeLinear")
         return out, scale
 
     def quantize_bias(self, name: str, s_x: float, s_w: np.ndarray, node) -> str:
@@ -120,9 +133,12 @@ class QDQBuilder:
         q = np.rint(b / scale.astype(np.float64))
         if np.any(np.abs(q) > INT32_MAX):
             raise UserError(f"{node_label(node)}: bias does not fit int32 in the accumulator scale s_x*s_w; the input range is too narrow for this bias.")
-        qname, out = name + "_quantized", name + "_dequantized"
-        self.new_inits[qname] = q.astype(np.int32)
-        self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int32), 0 if scale.size > 1 else None, name + "_DequantizeLinear")
+        # the int32 bias depends on the input scale: one per consumer node
+        key = f"{name}_{node.name}" if node.name else f"{name}_{_digest(scale)}"
+        qname, out = key + "_quantized", key + "_dequantized"
+        if qname not in self.new_inits:
+            self.new_inits[qname] = q.astype(np.int32)
+            self._dq(qname, out, scale, np.zeros_like(scale, dtype=np.int32), 0 if scale.size > 1 else None, key + "_DequantizeLinear")
         return out
 
     def quantize_const_operand(self, name: str) -> str:
@@ -217,9 +233,14 @@ def _quantize_constants(b: QDQBuilder, n: onnx.NodeProto, orig: onnx.NodeProto, 
             axis = 0 if attr(orig, "transB", 0) else 1
         else:
             axis = 1
-        w_out, s_w = b.quantize_weight(orig.input[1], axis)
+        has_bias = len(orig.input) > 2 and orig.input[2] and orig.input[2] in consts
+        min_scale = None
+        if has_bias:  # |bias| / (s_x * s_w) must stay well inside int32
+            bias = np.abs(np.asarray(consts[orig.input[2]], dtype=np.float64).reshape(-1))
+            min_scale = bias / (qparams[x].scale * BIAS_LIMIT)
+        w_out, s_w = b.quantize_weight(orig.input[1], axis, min_scale)
         n.input[1] = w_out
-        if len(orig.input) > 2 and orig.input[2] and orig.input[2] in consts:
+        if has_bias:
             n.input[2] = b.quantize_bias(orig.input[2], qparams[x].scale, s_w, orig)
     elif op in BINARY or op == "Concat":
         for i, name in enumerate(orig.input):
