@@ -130,3 +130,53 @@ def test_softmax_sums_to_one_on_its_grid():
     y = K.softmax(x, exp_table, {"axis": 1, "x_zp": 0, "y_zp": -128, "left_shift": ls, "y_mult": mm, "y_shift": ss}, "single")
     real = np.exp(x * scale) / np.exp(x * scale).sum(axis=1, keepdims=True)
     assert np.abs((y.astype(int) + 128) / 256.0 - real).max() <= 1.0 / 256 + 1e-6
+
+
+# ---- the lookup-table paths of the elementwise ops against their direct computation -------
+ALL8 = np.arange(-128, 128, dtype=np.int8)
+EDGE_ADD = [
+    {"a_zp": 3, "b_zp": -9, "y_zp": 2, "left_shift": 20, "a_mult": 1 << 30, "a_shift": 0,
+     "b_mult": 1500000000, "b_shift": -2, "y_mult": 1800000000, "y_shift": -19, "act_min": -128, "act_max": 127},
+    # extreme zero points and multipliers, a positive input shift, a narrowed activation range
+    {"a_zp": -128, "b_zp": 127, "y_zp": -128, "left_shift": 20, "a_mult": (1 << 31) - 1, "a_shift": 1,
+     "b_mult": 1 << 30, "b_shift": -10, "y_mult": (1 << 31) - 1, "y_shift": -12, "act_min": -128, "act_max": 0},
+    # exact halves: multipliers 2^30 with shifts that make every scaled value end in .5
+    {"a_zp": 0, "b_zp": 0, "y_zp": 0, "left_shift": 20, "a_mult": 1 << 30, "a_shift": -20,
+     "b_mult": 1 << 30, "b_shift": -20, "y_mult": 1 << 30, "y_shift": 0, "act_min": -128, "act_max": 127},
+]
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("case", range(len(EDGE_ADD)))
+@pytest.mark.parametrize("subtract", [False, True])
+def test_add_sub_table_equals_direct_on_every_pair(case, rounding, subtract):
+    p = EDGE_ADD[case]
+    a, b = ALL8[:, None], ALL8[None, :]
+    want = K._add_sub_direct(a, b, p, rounding, subtract)
+    assert np.array_equal(K.add_sub(a, b, p, rounding, subtract), want)
+    # broadcasting either way round, a batched operand against a const one
+    bat = np.broadcast_to(ALL8[:, None, None], (256, 1, 256)).copy()
+    assert np.array_equal(K.add_sub(bat, ALL8[None, None, :], p, rounding, subtract), want[:, None, :])
+    col = np.repeat(ALL8[:, None], 256, axis=1)  # col[j, i] = ALL8[j]
+    assert np.array_equal(K.add_sub(ALL8[None, :], col, p, rounding, subtract), want.T)
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_mul_and_requantize_tables_equal_direct(rounding):
+    pm = [{"a_zp": 3, "b_zp": -9, "y_zp": 2, "left_shift": 14, "y_mult": 1300000000, "y_shift": -20,
+           "act_min": -128, "act_max": 127},
+          {"a_zp": -128, "b_zp": -128, "y_zp": 127, "left_shift": 15, "y_mult": 1 << 30, "y_shift": -15,
+           "act_min": -50, "act_max": 127}]
+    for p in pm:
+        want = K._mul_direct(ALL8[:, None], ALL8[None, :], p, rounding)
+        assert np.array_equal(K.mul(ALL8[:, None], ALL8[None, :], p, rounding), want)
+    for zi, zo, m, s, ls in [(-7, -4, 2102686350, -22, 22), (127, -128, 1 << 30, -1, 0), (0, 0, (1 << 31) - 1, 0, 0)]:
+        want = K._requantize_direct(ALL8, zi, zo, m, s, rounding, ls)
+        assert np.array_equal(K.requantize(ALL8.reshape(2, 128), zi, zo, m, s, rounding, ls), want.reshape(2, 128))
+
+
+def test_lut_reads_table_at_x_plus_128():
+    table = np.random.default_rng(5).integers(-128, 128, size=256, dtype=np.int8)
+    x = np.random.default_rng(6).integers(-128, 128, size=(7, 3, 11), dtype=np.int8)
+    assert np.array_equal(K.lut(ALL8, table), table)
+    assert np.array_equal(K.lut(x, table), table[x.astype(np.int64) + 128])

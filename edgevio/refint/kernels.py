@@ -187,7 +187,68 @@ def fc(x, weight, bias, multiplier, shift, p, rounding):
     return _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (weight.shape[0],))
 
 
+# ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
+# add/sub/mul/requantize/concat have scalar parameters, so each output element is a function
+# of its one or two int8 operands alone. The table of that function is the direct kernel
+# below evaluated on every possible operand (pair), so looking it up is exact by
+# construction; it replaces 3 requantizations per element by one gather. Tables are
+# indexed by the operands' uint8 bit patterns (no +128 pass) and cached by parameter values.
+_INT8_BY_BITS = np.arange(256, dtype=np.uint8).view(np.int8)  # int8 value of each bit pattern
+_TABLES: dict = {}
+
+
+def _table(key, build):
+    """Cached table for `key`, built once by `build()`. Racing threads build equal tables."""
+    table = _TABLES.get(key)
+    if table is None:
+        if len(_TABLES) > 4096:
+            _TABLES.clear()
+        table = _TABLES[key] = build()
+    return table
+
+
+def _scalars(p, names):
+    """The parameters `names` as a hashable key, or None unless each is a plain integer."""
+    vals = tuple(p[k] for k in names)
+    return vals if all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in vals) else None
+
+
+def _bits(x: np.ndarray) -> np.ndarray:
+    return x.view(np.uint8)
+
+
+def _lookup1(table: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """table[bits(x)] for an int8 x; table has 256 entries in bit-pattern order."""
+    return np.take(table, _bits(x))
+
+
+def _lookup2(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """table[bits(a), bits(b)] for int8 a, b broadcasting; table is (256, 256) in bit order."""
+    idx = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.uint16)
+    np.left_shift(_bits(a), np.uint16(8), out=idx, dtype=np.uint16)
+    np.bitwise_or(idx, _bits(b), out=idx)
+    return np.take(table.reshape(-1), idx)
+
+
+def _is_int8(*xs) -> bool:
+    return all(isinstance(x, np.ndarray) and x.dtype == np.int8 for x in xs)
+
+
+_ADD_PARAMS = ("a_zp", "b_zp", "y_zp", "left_shift", "a_mult", "a_shift", "b_mult", "b_shift",
+               "y_mult", "y_shift", "act_min", "act_max")
+_MUL_PARAMS = ("a_zp", "b_zp", "y_zp", "left_shift", "y_mult", "y_shift", "act_min", "act_max")
+
+
 def add_sub(a, b, p, rounding, subtract=False):
+    key = _scalars(p, _ADD_PARAMS)
+    if key is None or not _is_int8(a, b):
+        return _add_sub_direct(a, b, p, rounding, subtract)
+    table = _table(("add_sub", rounding, subtract) + key, lambda: _add_sub_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, subtract))
+    return _lookup2(table, a, b)
+
+
+def _add_sub_direct(a, b, p, rounding, subtract=False):
     ls = p["left_shift"]
     sa = _rq(a.astype(np.float64) - p["a_zp"], p["a_mult"], p["a_shift"], rounding, ls).astype(np.int64)
     sb = _rq(b.astype(np.float64) - p["b_zp"], p["b_mult"], p["b_shift"], rounding, ls).astype(np.int64)
@@ -197,12 +258,31 @@ def add_sub(a, b, p, rounding, subtract=False):
 
 
 def mul(a, b, p, rounding):
+    key = _scalars(p, _MUL_PARAMS)
+    if key is None or not _is_int8(a, b):
+        return _mul_direct(a, b, p, rounding)
+    table = _table(("mul", rounding) + key, lambda: _mul_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
+    return _lookup2(table, a, b)
+
+
+def _mul_direct(a, b, p, rounding):
     prod = (a.astype(np.float64) - p["a_zp"]) * (b.astype(np.float64) - p["b_zp"])
     y = _rq(prod, p["y_mult"], p["y_shift"], rounding, p["left_shift"])
     return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
 
 
 def requantize(x, zp_in, zp_out, mult, shift, rounding, left_shift=0):
+    q = {"zp_in": zp_in, "zp_out": zp_out, "mult": mult, "shift": shift, "left_shift": left_shift}
+    key = _scalars(q, tuple(q))
+    if key is None or not _is_int8(x):
+        return _requantize_direct(x, zp_in, zp_out, mult, shift, rounding, left_shift)
+    table = _table(("requantize", rounding) + key, lambda: _requantize_direct(
+        _INT8_BY_BITS, zp_in, zp_out, mult, shift, rounding, left_shift))
+    return _lookup1(table, x)
+
+
+def _requantize_direct(x, zp_in, zp_out, mult, shift, rounding, left_shift=0):
     y = _rq(x.astype(np.float64) - zp_in, mult, shift, rounding, left_shift)
     return _clamp8(y + zp_out)
 
@@ -218,7 +298,10 @@ def concat(xs, p, rounding):
 
 
 def lut(x, table):
-    return table[x.astype(np.int16) + 128]
+    if not _is_int8(x):
+        return table[x.astype(np.int16) + 128]
+    # the same table reordered by bit pattern: entry u holds table[int8(u) + 128]
+    return _lookup1(table[_INT8_BY_BITS.astype(np.int16) + 128], x)
 
 
 def maxpool(x, p):
