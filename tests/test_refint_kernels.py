@@ -180,3 +180,107 @@ def test_lut_reads_table_at_x_plus_128():
     x = np.random.default_rng(6).integers(-128, 128, size=(7, 3, 11), dtype=np.int8)
     assert np.array_equal(K.lut(ALL8, table), table)
     assert np.array_equal(K.lut(x, table), table[x.astype(np.int64) + 128])
+
+
+# ---- conv/fc on float32 columns and the fused requantization --------------------------------
+MORE_CONV_CASES = [
+    dict(c=6, co=6, hw=(5, 7), k=(3, 3), strides=[1, 1], pads=[1, 1, 1, 1], dil=[1, 1], g=6),  # depthwise, stride 1
+    dict(c=3, co=6, hw=(1, 12), k=(1, 3), strides=[1, 1], pads=[0, 2, 0, 2], dil=[1, 2], g=3),  # channel multiplier 2
+    dict(c=4, co=4, hw=(6, 5), k=(3, 2), strides=[1, 1], pads=[2, 0, 1, 1], dil=[2, 1], g=2),
+    dict(c=3, co=5, hw=(3, 4), k=(1, 1), strides=[1, 1], pads=[1, 0, 0, 1], dil=[1, 1], g=1),  # padded 1x1
+    dict(c=4, co=3, hw=(7, 6), k=(3, 3), strides=[2, 3], pads=[1, 1, 0, 0], dil=[1, 1], g=1),
+    # 128 * sum|w| >= 2^24: too large for float32 columns, the float64 product must take over
+    dict(c=132, co=2, hw=(1, 3), k=(1, 8), strides=[1, 1], pads=[0, 3, 0, 4], dil=[1, 1], g=1, wmax=True),
+]
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("case", range(len(MORE_CONV_CASES)))
+def test_more_conv_layouts_match_naive_loops(case, rounding):
+    cfg = MORE_CONV_CASES[case]
+    rng = np.random.default_rng(100 + case)
+    x = rng.integers(-128, 128, size=(3, cfg["c"]) + cfg["hw"], dtype=np.int8)
+    wshape = (cfg["co"], cfg["c"] // cfg["g"]) + cfg["k"]
+    w = np.full(wshape, -127, dtype=np.int8) if cfg.get("wmax") else rng.integers(-127, 128, size=wshape, dtype=np.int8)
+    if cfg.get("wmax"):
+        x[:] = 127
+        x[0, :, 0, 0] = -128
+        assert K._gemm_dtype(w) == np.float64
+    b = rng.integers(-5000, 5000, size=cfg["co"]).astype(np.int32)
+    m, s = quantize_multipliers(rng.uniform(1e-6, 3e-2, size=cfg["co"]) / (1000 if cfg.get("wmax") else 1))
+    p = {"strides": cfg["strides"], "pads": cfg["pads"], "dilations": cfg["dil"], "groups": cfg["g"],
+         "x_zp": int(rng.integers(-20, 20)), "y_zp": int(rng.integers(-10, 10)), "act_min": -120, "act_max": 127}
+    assert np.array_equal(K.conv(x, w, b, m, s, p, rounding), naive_conv(x, w, b, m, s, p, rounding))
+
+
+def test_gemm_dtype_switches_at_the_float32_bound():
+    # 128 * sum|w| just below 2^24 stays float32, and the float32 product is exact there
+    k = (1 << 17) // 127 + 1  # 127 * k * 128 >= 2^24
+    w_over = np.full((1, k), 127, dtype=np.int8)
+    w_under = np.full((1, k - 1), 127, dtype=np.int8)
+    assert 128 * 127 * (k - 1) < (1 << 24) <= 128 * 127 * k
+    assert K._gemm_dtype(w_over) == np.float64 and K._gemm_dtype(w_under) == np.float32
+    x = np.full((3, k - 1), -128, dtype=np.int8)
+    x[1, ::2] = 127
+    got = x.astype(np.float32) @ w_under.astype(np.float32).T
+    assert np.array_equal(got.astype(np.int64), x.astype(np.int64) @ w_under.astype(np.int64).T)
+
+
+def _naive_requant(acc, bias, m, s, p):
+    out = np.empty(acc.shape, dtype=np.int64)
+    for idx in np.ndindex(acc.shape):
+        o = idx[-1]
+        v = int(mbqm(int(acc[idx]) + int(bias[o]), int(m[o]), int(s[o]), "single")) + p["y_zp"]
+        out[idx] = min(max(v, p["act_min"]), p["act_max"])
+    return out
+
+
+@pytest.mark.parametrize("y_zp,act", [(0, (-128, 127)), (-128, (-128, 127)), (127, (-128, 127)), (-5, (0, 90))])
+@pytest.mark.parametrize("shift", [-1, -13, -21, 1])
+@pytest.mark.parametrize("dtype", [np.float32, np.float64])
+def test_fused_requant_equals_integer_path_on_ties_and_extremes(y_zp, act, shift, dtype):
+    # M = 2^30 with t = 31 - shift makes acc * M / 2^t land exactly on halves (ties) for
+    # acc = 2^(t-31) mod 2^(t-30); extremes +-(2^21 - 1) and a random sample complete it.
+    bound = (1 << 21) - 1
+    t = 31 - shift
+    rng = np.random.default_rng(t + y_zp + 128)
+    step = 1 << max(t - 31, 0)
+    ties = np.array([step, -step, 3 * step, -3 * step, (1 << 20) + step, -(1 << 20) - step])
+    edges = np.array([0, 1, -1, bound - 4000, -bound + 4000, 2, -2])
+    acc = np.concatenate([ties, edges, rng.integers(-bound + 4000, bound - 4000, size=200)])
+    acc = acc[np.abs(acc) < (1 << 24) if dtype == np.float32 else slice(None)]
+    m = np.array([1 << 30, (1 << 31) - 1, 1518500250], dtype=np.int32)
+    s = np.full(3, shift, dtype=np.int32)
+    bias = np.array([0, -4000, 3999], dtype=np.int64)
+    p = {"y_zp": y_zp, "act_min": act[0], "act_max": act[1]}
+    a = np.repeat(acc[:, None], 3, axis=1).astype(dtype)
+    got = K._requant_acc(a.copy(), bias, m, s, p, "single", bound, (3,))
+    assert got.dtype == np.int8
+    assert np.array_equal(got.astype(np.int64), _naive_requant(acc[:, None].repeat(3, axis=1), bias, m, s, p))
+
+
+def test_requant_acc_falls_back_beyond_the_float_bounds():
+    # a net right shift of 52 rules out folding y_zp into the constant; bound 2^21 rules out
+    # the float path altogether: both fallbacks must agree with the integer transcription
+    acc = np.array([[0.0], [1.0], [-(1 << 20)], [(1 << 21) - 1], [-(1 << 21) + 1], [12345.0]])
+    p = {"y_zp": 100, "act_min": -128, "act_max": 127}
+    for shift, bound in [(-21, (1 << 21) - 1), (-3, 1 << 21), (-21, 1 << 21)]:
+        m, s, bias = np.array([(1 << 31) - 1], dtype=np.int32), np.array([shift], dtype=np.int32), np.array([0])
+        got = K._requant_acc(acc.copy(), bias, m, s, p, "single", bound, (1,))
+        assert np.array_equal(got.astype(np.int64), _naive_requant(acc.astype(np.int64), bias, m, s, p))
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_fc_float64_path_for_large_weights(rounding):
+    rng = np.random.default_rng(9)
+    k = 1100  # 128 * 127 * 1100 > 2^24
+    w = np.full((2, k), 127, dtype=np.int8)
+    w[1, ::3] = -128 + 1
+    assert K._gemm_dtype(w) == np.float64
+    x = rng.integers(-128, 128, size=(3, k), dtype=np.int8)
+    b = np.array([7, -9], dtype=np.int32)
+    m, s = quantize_multipliers([1e-6, 2e-6])
+    p = {"x_zp": 5, "y_zp": -1, "act_min": -128, "act_max": 127}
+    acc = (x.astype(np.int64) - 5) @ w.astype(np.int64).T + b
+    want = np.clip(np.vectorize(lambda v, o: int(mbqm(int(v), int(m[o]), int(s[o]), rounding)))(acc, np.arange(2)) - 1, -128, 127)
+    assert np.array_equal(K.fc(x, w, b, m, s, p, rounding), want)

@@ -85,21 +85,38 @@ def _pad4(x: np.ndarray, pads, value) -> np.ndarray:
 def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
     """int8 output of accumulators acc (bias not yet added), channel vectors reshaped to `shape`.
 
-    Single rounding with |acc + bias| < 2^21 and a net right shift t <= 52 takes a fused
-    float64 path, exact for the same reasons as arith.requant_float: floor(acc*f + (bias*f
-    + 1/2)) with f = M * 2^-t, every term an exactly representable dyadic rational.
+    acc is float32 or float64, integer valued. Single rounding with |acc + bias| < 2^21 and a
+    net right shift t <= 52 takes a fused float64 path, exact for the same reasons as
+    arith.requant_float: floor(acc*f + (bias*f + 1/2)) with f = M * 2^-t, every term an
+    exactly representable dyadic rational.
     """
     t = 31 - shift.astype(np.int64)
-    if rounding == "single" and bound < (1 << 21) and int(t.max()) <= 52:
+    t_max = int(t.max(initial=0))
+    if rounding == "single" and bound < (1 << 21) and t_max <= 52:
         f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
+        m_max = int(multiplier.max(initial=0))
+        off = int(p["y_zp"]) + 128
+        # Cheaper still: fold y_zp + 128 into the constant, clip, and let the float -> uint8
+        # cast (truncation, = floor on values >= 0) do the floor. Every value is a multiple of
+        # 2^-t; the sum stays exact while its magnitude in those units, at most
+        # bound*M + 2^(t-1) + |off|*2^t, is below 2^53. floor(clip(v, lo, hi)) equals
+        # clip(floor(v), lo, hi) for integer lo, hi, and uint8 k ^ 0x80 is the int8 k - 128.
+        if bound * m_max + (1 << max(t_max - 1, 0)) + abs(off) * (1 << t_max) < (1 << 53):
+            c = bias.astype(np.float64).reshape(shape) * f + (0.5 + off)
+            u = np.multiply(acc, f, dtype=np.float64)  # float32 acc: exact widening first
+            u += c
+            np.clip(u, p["act_min"] + 128, p["act_max"] + 128, out=u)
+            y = u.astype(np.uint8)
+            y ^= 0x80
+            return y.view(np.int8)
         c = bias.astype(np.float64).reshape(shape) * f + 0.5
-        acc *= f
-        acc += c
-        np.floor(acc, out=acc)
-        acc += p["y_zp"]
-        np.clip(acc, p["act_min"], p["act_max"], out=acc)
-        return acc.astype(np.int8)
-    acc += bias.astype(np.float64).reshape(shape)
+        u = np.multiply(acc, f, dtype=np.float64)
+        u += c
+        np.floor(u, out=u)
+        u += p["y_zp"]
+        np.clip(u, p["act_min"], p["act_max"], out=u)
+        return u.astype(np.int8)
+    acc = acc.astype(np.float64) + bias.astype(np.float64).reshape(shape)
     y = _rq(acc, multiplier.reshape(shape), shift.reshape(shape), rounding)
     return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
 
@@ -110,78 +127,86 @@ def _acc_bound(weight, bias, x_zp) -> int:
     return int((wsum * (255 + abs(int(x_zp))) + np.abs(bias.astype(np.int64))).max(initial=0))
 
 
+def _gemm_dtype(weight) -> type:
+    """float32 when a product of raw int8 inputs with `weight` is exact in float32, else float64.
+
+    Every product x*w and every partial sum, in whatever order (and with whatever FMA use)
+    BLAS picks, is an integer of magnitude <= 128 * max_row sum|w|; below 2^24 all of them
+    are exactly representable in float32, so each float32 operation is exact. float64 is
+    exact up to 2^53, which the lowering guarantees for every accumulator.
+    """
+    wsum = np.abs(weight.astype(np.int64)).reshape(weight.shape[0], -1).sum(axis=1)
+    return np.float32 if 128 * int(wsum.max(initial=0)) < (1 << 24) else np.float64
+
+
+def _im2col(xp: np.ndarray, kernel, strides, dilations, dtype):
+    """(N, C, taps, L) columns of padded input xp, the (Ho, Wo) output and the row pitch.
+
+    Output position (r, q) is column r * pitch + q. At stride 1 the columns are offsets into
+    the flattened (H*W) plane (pitch = padded width): each copy runs over long contiguous
+    rows, several times faster than W-wide ones; the columns past the right edge are
+    computed and dropped by _uncol.
+    """
+    n, c, hp, wp = xp.shape
+    (kh, kw), (dh, dw) = kernel, dilations
+    ho, wo = _out_size(xp, kernel, strides, dilations)
+    if tuple(strides) == (1, 1):
+        if (kh, kw) == (1, 1):
+            return xp.reshape(n, c, 1, hp * wp).astype(dtype), (ho, wo), wp
+        flat = xp.reshape(n, c, hp * wp)
+        length = (ho - 1) * wp + wo
+        cols = np.empty((n, c, kh * kw, length), dtype=dtype)
+        for i in range(kh):
+            for j in range(kw):
+                off = i * dh * wp + j * dw
+                cols[:, :, i * kw + j] = flat[:, :, off:off + length]
+        return cols, (ho, wo), wp
+    cols = np.empty((n, c, kh, kw, ho, wo), dtype=dtype)
+    for i in range(kh):
+        for j in range(kw):
+            cols[:, :, i, j] = _tap(xp, i, j, (ho, wo), strides, dilations)
+    return cols.reshape(n, c, kh * kw, ho * wo), (ho, wo), wo
+
+
+def _uncol(y: np.ndarray, out_hw, pitch: int) -> np.ndarray:
+    """(N, Co, L) values at columns r * pitch + q -> (N, Co, Ho, Wo)."""
+    n, co, length = y.shape
+    ho, wo = out_hw
+    if pitch == wo and length == ho * wo:
+        return y.reshape(n, co, ho, wo)
+    full = np.empty((n, co, ho * pitch), dtype=y.dtype)
+    full[:, :, :length] = y
+    return full.reshape(n, co, ho, pitch)[:, :, :, :wo]
+
+
 def conv(x, weight, bias, multiplier, shift, p, rounding):
-    """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis."""
+    """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis.
+
+    One batched product per call: weight (G, Co/G, K) @ columns (N, G, K, L), K = C/G * taps,
+    which BLAS runs sample by sample on the natural (N, C, L) layout (no transposes).
+    """
     n, c = x.shape[:2]
     co, cg, kh, kw = weight.shape
     g = p["groups"]
     zp = p["x_zp"]
     bound = _acc_bound(weight, bias, zp)
-    wf = weight.astype(np.float64)
-    if cg == 1 and co == g:
-        # depthwise: one multiply-add per tap over the whole batch; padding holds x_zp -> 0
-        taps = _Taps(_pad4(x.astype(np.float64) - zp, p["pads"], 0.0), (kh, kw), p["strides"], p["dilations"])
-        acc = None
-        for i, j, view in taps:
-            term = view * wf[:, 0, i, j].reshape((1, co) + (1,) * (view.ndim - 2))
-            acc = term if acc is None else np.add(acc, term, out=acc)
-        acc = np.ascontiguousarray(taps.finish(acc))
-        return _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, (1, co, 1, 1))
     # x_zp is folded into the bias: sum (x - zp) w = sum x w - zp sum w, and padding with zp
     # contributes zp w - zp w = 0.
     folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
+    dtype = _gemm_dtype(weight)
     xp = _pad4(x, p["pads"], zp)
-    og = co // g
-    if p["strides"] == [1, 1]:
-        acc, ho, wo = _conv_stride1(xp, wf, g, p["dilations"])
-        y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (co, 1))
-        n_, hp, wp = n, xp.shape[2], xp.shape[3]
-        full = np.zeros((co, n_ * hp * wp), dtype=np.int8)
-        full[:, :y.shape[1]] = y
-        return full.reshape(co, n_, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3)
-    # strided: im2col in channels-last order, one BLAS product per group
-    ho, wo = _out_size(xp, (kh, kw), p["strides"], p["dilations"])
-    cols = np.empty((n, ho, wo, c, kh, kw))
-    for i in range(kh):
-        for j in range(kw):
-            cols[:, :, :, :, i, j] = _tap(xp, i, j, (ho, wo), p["strides"], p["dilations"]).transpose(0, 2, 3, 1)
-    parts = []
-    for gi in range(g):
-        block = cols[:, :, :, gi * cg:(gi + 1) * cg].reshape(n * ho * wo, cg * kh * kw)
-        wmat = wf[gi * og:(gi + 1) * og].reshape(og, cg * kh * kw)
-        parts.append(block @ wmat.T)
-    acc = parts[0] if g == 1 else np.concatenate(parts, axis=1)
-    y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (1, co))
-    return y.reshape(n, ho, wo, co).transpose(0, 3, 1, 2)
-
-
-def _conv_stride1(xp: np.ndarray, wf: np.ndarray, groups: int, dilations):
-    """Stride-1 convolution as one large GEMM per kernel tap.
-
-    The padded batch is laid out as (C, N*Hp*Wp); tap (i, j) is then the same matrix shifted
-    by i*dh*Wp + j*dw columns, so acc (Co, positions) = sum over taps of W_tap @ shifted.
-    Positions whose window crosses a row or sample edge are computed and discarded.
-    """
-    n, c, hp, wp = xp.shape
-    co, cg, kh, kw = wf.shape
-    dh, dw = dilations
-    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
-    src = xp.transpose(1, 0, 2, 3).astype(np.float64).reshape(c, n * hp * wp)
-    length = n * hp * wp - (dh * (kh - 1) * wp + dw * (kw - 1))
-    og = co // groups
-    acc = np.zeros((co, length))
-    for gi in range(groups):
-        rows, chans = slice(gi * og, (gi + 1) * og), slice(gi * cg, (gi + 1) * cg)
-        for i in range(kh):
-            for j in range(kw):
-                off = i * dh * wp + j * dw
-                acc[rows] += wf[rows, :, i, j] @ src[chans, off:off + length]
-    return acc, ho, wo
+    cols, out_hw, pitch = _im2col(xp, (kh, kw), p["strides"], p["dilations"], dtype)
+    k, length = cg * kh * kw, cols.shape[-1]
+    wmat = weight.reshape(g, co // g, k).astype(dtype)
+    acc = np.matmul(wmat, cols.reshape(n, g, k, length)).reshape(n, co, length)
+    y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (co, 1))
+    return _uncol(y, out_hw, pitch)
 
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
     """x (..., K) -> (..., N): rows are all leading dimensions; x_zp folded into the bias."""
-    acc = x.astype(np.float64) @ weight.astype(np.float64).T
+    dtype = _gemm_dtype(weight)  # exact, see _gemm_dtype
+    acc = x.astype(dtype) @ weight.astype(dtype).T
     folded = bias.astype(np.int64) - p["x_zp"] * weight.astype(np.int64).sum(axis=1)
     bound = _acc_bound(weight, bias, p["x_zp"])
     return _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (weight.shape[0],))
