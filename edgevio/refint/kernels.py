@@ -82,43 +82,60 @@ def _pad4(x: np.ndarray, pads, value) -> np.ndarray:
     return np.pad(x, ((0, 0), (0, 0), (top, bottom), (left, right)), constant_values=value)
 
 
-def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
-    """int8 output of accumulators acc (bias not yet added), channel vectors reshaped to `shape`.
+class _Requant:
+    """Per-channel requantization of integer accumulators (bias not yet added) to int8.
 
+    Channel vectors are reshaped to `shape`; the constants are computed once, at creation.
     acc is float32 or float64, integer valued. Single rounding with |acc + bias| < 2^21 and a
     net right shift t <= 52 takes a fused float64 path, exact for the same reasons as
     arith.requant_float: floor(acc*f + (bias*f + 1/2)) with f = M * 2^-t, every term an
-    exactly representable dyadic rational.
+    exactly representable dyadic rational. Otherwise the general exact path (_rq).
     """
-    t = 31 - shift.astype(np.int64)
-    t_max = int(t.max(initial=0))
-    if rounding == "single" and bound < (1 << 21) and t_max <= 52:
-        f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
-        m_max = int(multiplier.max(initial=0))
-        off = int(p["y_zp"]) + 128
-        # Cheaper still: fold y_zp + 128 into the constant, clip, and let the float -> uint8
-        # cast (truncation, = floor on values >= 0) do the floor. Every value is a multiple of
-        # 2^-t; the sum stays exact while its magnitude in those units, at most
-        # bound*M + 2^(t-1) + |off|*2^t, is below 2^53. floor(clip(v, lo, hi)) equals
-        # clip(floor(v), lo, hi) for integer lo, hi, and uint8 k ^ 0x80 is the int8 k - 128.
-        if bound * m_max + (1 << max(t_max - 1, 0)) + abs(off) * (1 << t_max) < (1 << 53):
-            c = bias.astype(np.float64).reshape(shape) * f + (0.5 + off)
-            u = np.multiply(acc, f, dtype=np.float64)  # float32 acc: exact widening first
-            u += c
-            np.clip(u, p["act_min"] + 128, p["act_max"] + 128, out=u)
+
+    def __init__(self, bias, multiplier, shift, p, rounding, bound, shape):
+        self.y_zp, self.act_min, self.act_max = int(p["y_zp"]), int(p["act_min"]), int(p["act_max"])
+        t = 31 - shift.astype(np.int64)
+        t_max = int(t.max(initial=0))
+        self.mode = "int"
+        if rounding == "single" and bound < (1 << 21) and t_max <= 52:
+            self.f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
+            m_max = int(multiplier.max(initial=0))
+            off = self.y_zp + 128
+            # Cheaper still: fold y_zp + 128 into the constant, clip, and let the float ->
+            # uint8 cast (truncation, = floor on values >= 0) do the floor. Every value is a
+            # multiple of 2^-t; the sum stays exact while its magnitude in those units, at
+            # most bound*M + 2^(t-1) + |off|*2^t, is below 2^53. floor(clip(v, lo, hi))
+            # equals clip(floor(v), lo, hi) for integer lo, hi; uint8 k ^ 0x80 is int8 k - 128.
+            if bound * m_max + (1 << max(t_max - 1, 0)) + abs(off) * (1 << t_max) < (1 << 53):
+                self.mode = "fused"
+                self.c = bias.astype(np.float64).reshape(shape) * self.f + (0.5 + off)
+            else:
+                self.mode = "floor"
+                self.c = bias.astype(np.float64).reshape(shape) * self.f + 0.5
+        else:
+            self.bias = bias.astype(np.float64).reshape(shape)
+            self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
+
+    def __call__(self, acc: np.ndarray) -> np.ndarray:
+        if self.mode == "int":
+            y = _rq(acc.astype(np.float64) + self.bias, self.multiplier, self.shift, self.rounding)
+            return _clamp8(y + self.y_zp, self.act_min, self.act_max)
+        u = np.multiply(acc, self.f, dtype=np.float64)  # a float32 acc is widened exactly first
+        u += self.c
+        if self.mode == "fused":
+            np.clip(u, self.act_min + 128, self.act_max + 128, out=u)
             y = u.astype(np.uint8)
             y ^= 0x80
             return y.view(np.int8)
-        c = bias.astype(np.float64).reshape(shape) * f + 0.5
-        u = np.multiply(acc, f, dtype=np.float64)
-        u += c
         np.floor(u, out=u)
-        u += p["y_zp"]
-        np.clip(u, p["act_min"], p["act_max"], out=u)
+        u += self.y_zp
+        np.clip(u, self.act_min, self.act_max, out=u)
         return u.astype(np.int8)
-    acc = acc.astype(np.float64) + bias.astype(np.float64).reshape(shape)
-    y = _rq(acc, multiplier.reshape(shape), shift.reshape(shape), rounding)
-    return _clamp8(y + p["y_zp"], p["act_min"], p["act_max"])
+
+
+def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
+    """int8 output of accumulators acc (bias not yet added): see _Requant."""
+    return _Requant(bias, multiplier, shift, p, rounding, bound, shape)(acc)
 
 
 def _acc_bound(weight, bias, x_zp) -> int:
@@ -139,33 +156,68 @@ def _gemm_dtype(weight) -> type:
     return np.float32 if 128 * int(wsum.max(initial=0)) < (1 << 24) else np.float64
 
 
-def _im2col(xp: np.ndarray, kernel, strides, dilations, dtype):
-    """(N, C, taps, L) columns of padded input xp, the (Ho, Wo) output and the row pitch.
+class _Gemm:
+    """A conv/fc step's constants, prepared once: the weight matrix in the exact product dtype
+    (see _gemm_dtype) and the requantization with x_zp folded into the bias."""
 
-    Output position (r, q) is column r * pitch + q. At stride 1 the columns are offsets into
-    the flattened (H*W) plane (pitch = padded width): each copy runs over long contiguous
-    rows, several times faster than W-wide ones; the columns past the right edge are
-    computed and dropped by _uncol.
+    def __init__(self, weight, bias, multiplier, shift, p, rounding, groups, shape):
+        co = weight.shape[0]
+        zp = p["x_zp"]
+        self.dtype = _gemm_dtype(weight)
+        if groups is None:  # fc: x (rows, K) @ weight.T
+            self.wmat = weight.astype(self.dtype).T
+        else:  # conv: (G, Co/G, C/G * taps)
+            self.wmat = weight.reshape(groups, co // groups, -1).astype(self.dtype)
+        # sum (x - zp) w = sum x w - zp sum w; conv padding holds zp and so contributes 0
+        folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
+        self.requant = _Requant(folded, multiplier, shift, p, rounding, _acc_bound(weight, bias, zp), shape)
+
+
+_GEMMS: dict = {}
+
+
+def _gemm(weight, bias, multiplier, shift, p, rounding, groups, shape) -> _Gemm:
+    """The cached _Gemm of these constants, keyed by their contents (not their identity, so
+    an array changed in place is never served stale constants)."""
+    key = (rounding, groups, shape, p["x_zp"], p["y_zp"], p["act_min"], p["act_max"]) + tuple(
+        (a.dtype.str, a.shape, a.tobytes()) for a in (weight, bias, multiplier, shift))
+    plan = _GEMMS.get(key)
+    if plan is None:
+        if len(_GEMMS) > 1024:
+            _GEMMS.clear()
+        plan = _GEMMS[key] = _Gemm(weight, bias, multiplier, shift, p, rounding, groups, shape)
+    return plan
+
+
+def _im2col(xp: np.ndarray, kernel, strides, dilations, dtype):
+    """Channel-major (C, taps, N, L) columns of padded input xp, the (Ho, Wo) output, the pitch.
+
+    Output position (r, q) of a sample is column r * pitch + q. At stride 1 the columns are
+    offsets into the flattened (H*W) plane (pitch = padded width): each copy runs over long
+    contiguous rows, several times faster than W-wide ones; the columns past the right edge
+    are computed and dropped by _uncol. Channel-major columns make each group's product one
+    large GEMM (or, depthwise, one GEMV per channel) instead of one small GEMM per sample.
     """
     n, c, hp, wp = xp.shape
     (kh, kw), (dh, dw) = kernel, dilations
     ho, wo = _out_size(xp, kernel, strides, dilations)
     if tuple(strides) == (1, 1):
+        src = xp.reshape(n, c, hp * wp).transpose(1, 0, 2)
         if (kh, kw) == (1, 1):
-            return xp.reshape(n, c, 1, hp * wp).astype(dtype), (ho, wo), wp
-        flat = xp.reshape(n, c, hp * wp)
+            return src.astype(dtype).reshape(c, 1, n, hp * wp), (ho, wo), wp
         length = (ho - 1) * wp + wo
-        cols = np.empty((n, c, kh * kw, length), dtype=dtype)
+        cols = np.empty((c, kh * kw, n, length), dtype=dtype)
         for i in range(kh):
             for j in range(kw):
                 off = i * dh * wp + j * dw
-                cols[:, :, i * kw + j] = flat[:, :, off:off + length]
+                cols[:, i * kw + j] = src[:, :, off:off + length]
         return cols, (ho, wo), wp
-    cols = np.empty((n, c, kh, kw, ho, wo), dtype=dtype)
+    cols = np.empty((c, kh, kw, n, ho, wo), dtype=dtype)
+    xt = xp.transpose(1, 0, 2, 3)
     for i in range(kh):
         for j in range(kw):
-            cols[:, :, i, j] = _tap(xp, i, j, (ho, wo), strides, dilations)
-    return cols.reshape(n, c, kh * kw, ho * wo), (ho, wo), wo
+            cols[:, i, j] = _tap(xt, i, j, (ho, wo), strides, dilations)
+    return cols.reshape(c, kh * kw, n, ho * wo), (ho, wo), wo
 
 
 def _uncol(y: np.ndarray, out_hw, pitch: int) -> np.ndarray:
@@ -182,34 +234,24 @@ def _uncol(y: np.ndarray, out_hw, pitch: int) -> np.ndarray:
 def conv(x, weight, bias, multiplier, shift, p, rounding):
     """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis.
 
-    One batched product per call: weight (G, Co/G, K) @ columns (N, G, K, L), K = C/G * taps,
-    which BLAS runs sample by sample on the natural (N, C, L) layout (no transposes).
+    One product per group over all samples: weight (G, Co/G, K) @ columns (G, K, N*L),
+    K = C/G * taps, then the requantization on the channel-major (Co, N, L) result.
     """
-    n, c = x.shape[:2]
-    co, cg, kh, kw = weight.shape
+    n = x.shape[0]
+    co = weight.shape[0]
     g = p["groups"]
-    zp = p["x_zp"]
-    bound = _acc_bound(weight, bias, zp)
-    # x_zp is folded into the bias: sum (x - zp) w = sum x w - zp sum w, and padding with zp
-    # contributes zp w - zp w = 0.
-    folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
-    dtype = _gemm_dtype(weight)
-    xp = _pad4(x, p["pads"], zp)
-    cols, out_hw, pitch = _im2col(xp, (kh, kw), p["strides"], p["dilations"], dtype)
-    k, length = cg * kh * kw, cols.shape[-1]
-    wmat = weight.reshape(g, co // g, k).astype(dtype)
-    acc = np.matmul(wmat, cols.reshape(n, g, k, length)).reshape(n, co, length)
-    y = _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (co, 1))
-    return _uncol(y, out_hw, pitch)
+    plan = _gemm(weight, bias, multiplier, shift, p, rounding, g, (co, 1, 1))
+    xp = _pad4(x, p["pads"], p["x_zp"])
+    cols, out_hw, pitch = _im2col(xp, weight.shape[2:], p["strides"], p["dilations"], plan.dtype)
+    length = cols.shape[-1]
+    acc = np.matmul(plan.wmat, cols.reshape(g, -1, n * length)).reshape(co, n, length)
+    return _uncol(plan.requant(acc).transpose(1, 0, 2), out_hw, pitch)
 
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
     """x (..., K) -> (..., N): rows are all leading dimensions; x_zp folded into the bias."""
-    dtype = _gemm_dtype(weight)  # exact, see _gemm_dtype
-    acc = x.astype(dtype) @ weight.astype(dtype).T
-    folded = bias.astype(np.int64) - p["x_zp"] * weight.astype(np.int64).sum(axis=1)
-    bound = _acc_bound(weight, bias, p["x_zp"])
-    return _requant_acc(acc, folded, multiplier, shift, p, rounding, bound, (weight.shape[0],))
+    plan = _gemm(weight, bias, multiplier, shift, p, rounding, None, (weight.shape[0],))
+    return plan.requant(x.astype(plan.dtype) @ plan.wmat)
 
 
 # ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
