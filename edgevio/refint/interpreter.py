@@ -119,10 +119,17 @@ def _blas_limit(n: int):
     return _BLAS.limit(limits=n, user_api="blas")
 
 
-def _split(n: int, threads: int | None) -> list[tuple[int, int]]:
-    """Sample chunks for worker threads; small batches are not worth a thread's start-up."""
-    threads = min(threads or os.cpu_count() or 1, 8)
-    if n < 256 or threads < 2:
+# Below this many activation elements per chunk a worker thread costs more than it saves
+# (start-up, and the GIL held between numpy calls): a small model or batch runs in one chunk.
+_MIN_CHUNK_ELEMENTS = 1 << 18
+
+
+def _split(n: int, threads: int | None, per_sample: int = _MIN_CHUNK_ELEMENTS) -> list[tuple[int, int]]:
+    """Sample chunks for worker threads; small batches are not worth a thread's start-up.
+
+    per_sample is the number of activation elements one sample produces."""
+    threads = min(threads or os.cpu_count() or 1, 8, n * per_sample // _MIN_CHUNK_ELEMENTS)
+    if n < 2 or threads < 2:
         return [(0, n)]
     bounds = np.linspace(0, n, threads + 1).astype(int)
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
@@ -143,7 +150,8 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
     n = check_inputs(prog, inputs)
     if is_batch_vectorizable(prog):
         names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
-        chunks = _split(n, threads)
+        per_sample = sum(t.size for t in prog.tensors.values() if t.kind != "const")
+        chunks = _split(n, threads, per_sample)
         # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
         # several times slower than one thread (measured), and fight the chunk threads.
         with _blas_limit(1):
