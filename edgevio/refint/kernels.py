@@ -1,12 +1,14 @@
 """One plain numpy function per integer step op (see edgevio/lower/program.py for semantics).
 
-Arrays carry samples on the first axis. Accumulation uses float64 BLAS on int8-valued
-operands: every product and partial sum is an integer below 2^53, so the result is exact;
-the lowering bounds |acc| so this holds. Requantization is the exact integer arithmetic of
-edgevio.refint.arith.
+Arrays carry samples on the first axis. Accumulation uses float32 or float64 BLAS on
+int8-valued operands: every product and partial sum is an integer below 2^24 (float32, see
+_gemm_dtype) or 2^53 (float64), so the result is exact; the lowering bounds |acc| so this
+holds. Requantization is the exact integer arithmetic of edgevio.refint.arith.
 """
 
 from __future__ import annotations
+
+import threading
 
 import numpy as np
 
@@ -20,6 +22,25 @@ def _rq(v: np.ndarray, multiplier, shift, rounding: str, left_shift: int = 0) ->
     if v.dtype.kind == "f" and float_path_ok(v, shift, rounding):
         return requant_float(v, multiplier, shift, rounding, left_shift)
     return requant(v.astype(np.int64) << left_shift, multiplier, shift, rounding)
+
+
+_WORK = threading.local()
+
+
+def _scratch(tag: str, shape, dtype) -> np.ndarray:
+    """A reusable per-thread buffer for one of a kernel's temporaries, never a returned array.
+
+    A fresh large array costs a page fault per 4 KiB (the allocator maps and unmaps it each
+    time): measured, as much time as the arithmetic on it. Distinct tags for temporaries that
+    are alive at the same time.
+    """
+    bufs = _WORK.__dict__.setdefault("bufs", {})
+    shape = tuple(int(d) for d in shape)
+    nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    buf = bufs.get(tag)
+    if buf is None or buf.size < nbytes:
+        buf = bufs[tag] = np.empty(max(nbytes, 1), dtype=np.uint8)
+    return buf[:nbytes].view(dtype).reshape(shape)
 
 
 def _clamp8(v: np.ndarray, lo: int = -128, hi: int = 127) -> np.ndarray:
@@ -75,11 +96,18 @@ class _Taps:
         return full.reshape(self.n, self.c, ho, self.wp)[:, :, :, :wo]
 
 
-def _pad4(x: np.ndarray, pads, value) -> np.ndarray:
+def _pad4(x: np.ndarray, pads, value, tag: str | None = None) -> np.ndarray:
+    """x with H/W padding `value`; into the scratch buffer `tag` if given (a temporary)."""
     top, left, bottom, right = pads
     if not any(pads):
         return x
-    return np.pad(x, ((0, 0), (0, 0), (top, bottom), (left, right)), constant_values=value)
+    if tag is None:
+        return np.pad(x, ((0, 0), (0, 0), (top, bottom), (left, right)), constant_values=value)
+    n, c, h, w = x.shape
+    xp = _scratch(tag, (n, c, h + top + bottom, w + left + right), x.dtype)
+    xp.fill(value)
+    xp[:, :, top:top + h, left:left + w] = x
+    return xp
 
 
 class _Requant:
@@ -116,21 +144,29 @@ class _Requant:
             self.bias = bias.astype(np.float64).reshape(shape)
             self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
 
-    def __call__(self, acc: np.ndarray) -> np.ndarray:
+    def __call__(self, acc: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+        """int8 result of acc, written into `out` (an int8 array of acc's shape) if given."""
         if self.mode == "int":
             y = _rq(acc.astype(np.float64) + self.bias, self.multiplier, self.shift, self.rounding)
-            return _clamp8(y + self.y_zp, self.act_min, self.act_max)
-        u = np.multiply(acc, self.f, dtype=np.float64)  # a float32 acc is widened exactly first
-        u += self.c
-        if self.mode == "fused":
-            np.clip(u, self.act_min + 128, self.act_max + 128, out=u)
-            y = u.astype(np.uint8)
-            y ^= 0x80
-            return y.view(np.int8)
-        np.floor(u, out=u)
-        u += self.y_zp
-        np.clip(u, self.act_min, self.act_max, out=u)
-        return u.astype(np.int8)
+            y = _clamp8(y + self.y_zp, self.act_min, self.act_max)
+        else:
+            u = _scratch("requant", acc.shape, np.float64)
+            np.multiply(acc, self.f, out=u)  # a float32 acc is widened exactly first
+            u += self.c
+            if self.mode == "fused":
+                # clip in float64 (the loop is forced), then the truncating cast to uint8
+                y = (np.empty(acc.shape, dtype=np.int8) if out is None else out).view(np.uint8)
+                np.clip(u, self.act_min + 128, self.act_max + 128, out=y, casting="unsafe", dtype=np.float64)
+                y ^= 0x80
+                return y.view(np.int8)
+            np.floor(u, out=u)
+            u += self.y_zp
+            np.clip(u, self.act_min, self.act_max, out=u)
+            y = u.astype(np.int8)
+        if out is None:
+            return y
+        out[...] = y
+        return out
 
 
 def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
@@ -204,15 +240,17 @@ def _im2col(xp: np.ndarray, kernel, strides, dilations, dtype):
     if tuple(strides) == (1, 1):
         src = xp.reshape(n, c, hp * wp).transpose(1, 0, 2)
         if (kh, kw) == (1, 1):
-            return src.astype(dtype).reshape(c, 1, n, hp * wp), (ho, wo), wp
+            cols = _scratch("cols", (c, 1, n, hp * wp), dtype)
+            cols[:, 0] = src
+            return cols, (ho, wo), wp
         length = (ho - 1) * wp + wo
-        cols = np.empty((c, kh * kw, n, length), dtype=dtype)
+        cols = _scratch("cols", (c, kh * kw, n, length), dtype)
         for i in range(kh):
             for j in range(kw):
                 off = i * dh * wp + j * dw
                 cols[:, i * kw + j] = src[:, :, off:off + length]
         return cols, (ho, wo), wp
-    cols = np.empty((c, kh, kw, n, ho, wo), dtype=dtype)
+    cols = _scratch("cols", (c, kh, kw, n, ho, wo), dtype)
     xt = xp.transpose(1, 0, 2, 3)
     for i in range(kh):
         for j in range(kw):
@@ -220,12 +258,12 @@ def _im2col(xp: np.ndarray, kernel, strides, dilations, dtype):
     return cols.reshape(c, kh * kw, n, ho * wo), (ho, wo), wo
 
 
-def _uncol(y: np.ndarray, out_hw, pitch: int) -> np.ndarray:
-    """(N, Co, L) values at columns r * pitch + q -> (N, Co, Ho, Wo)."""
+def _uncol(y: np.ndarray, out_hw, pitch: int, copy: bool = False) -> np.ndarray:
+    """(N, Co, L) values at columns r * pitch + q -> (N, Co, Ho, Wo), a fresh array if copy."""
     n, co, length = y.shape
     ho, wo = out_hw
     if pitch == wo and length == ho * wo:
-        return y.reshape(n, co, ho, wo)
+        return np.array(y).reshape(n, co, ho, wo) if copy else y.reshape(n, co, ho, wo)
     full = np.empty((n, co, ho * pitch), dtype=y.dtype)
     full[:, :, :length] = y
     return full.reshape(n, co, ho, pitch)[:, :, :, :wo]
@@ -241,11 +279,46 @@ def conv(x, weight, bias, multiplier, shift, p, rounding):
     co = weight.shape[0]
     g = p["groups"]
     plan = _gemm(weight, bias, multiplier, shift, p, rounding, g, (co, 1, 1))
-    xp = _pad4(x, p["pads"], p["x_zp"])
+    xp = _pad4(x, p["pads"], p["x_zp"], tag="pad")
+    if weight.shape[1] == 1 and g == co and tuple(p["strides"]) == (1, 1):
+        return _depthwise_stride1(xp, plan, weight.shape[2:], p["dilations"])
     cols, out_hw, pitch = _im2col(xp, weight.shape[2:], p["strides"], p["dilations"], plan.dtype)
     length = cols.shape[-1]
-    acc = np.matmul(plan.wmat, cols.reshape(g, -1, n * length)).reshape(co, n, length)
-    return _uncol(plan.requant(acc).transpose(1, 0, 2), out_hw, pitch)
+    acc = _scratch("acc", (g, co // g, n * length), plan.dtype)
+    np.matmul(plan.wmat, cols.reshape(g, -1, n * length), out=acc)
+    y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), np.int8))
+    return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
+
+
+def _depthwise_stride1(xp: np.ndarray, plan: _Gemm, kernel, dilations) -> np.ndarray:
+    """Depthwise stride-1 conv as one multiply-add per tap over the whole batch.
+
+    Channel-major: each channel's padded planes of all samples form one row of length
+    N*Hp*Wp, and tap (i, j) is that row shifted by i*dh*Wp + j*dw. Positions whose window
+    crosses a plane's edge are computed and dropped. float32 is exact as in _gemm_dtype.
+    """
+    n, c, hp, wp = xp.shape
+    (kh, kw), (dh, dw) = kernel, dilations
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    total = n * hp * wp
+    length = total - (dh * (kh - 1) * wp + dw * (kw - 1))
+    src = _scratch("cols", (c, n, hp * wp), plan.dtype)
+    src[...] = xp.reshape(n, c, hp * wp).transpose(1, 0, 2)
+    src = src.reshape(c, total)
+    acc = _scratch("acc", (c, total), plan.dtype)
+    acc[:, length:] = 0  # dropped positions: any defined value
+    head, term = acc[:, :length], _scratch("term", (c, length), plan.dtype)
+    w = plan.wmat.reshape(c, kh * kw)
+    for i in range(kh):
+        for j in range(kw):
+            off, col = i * dh * wp + j * dw, w[:, i * kw + j:i * kw + j + 1]
+            if i == j == 0:
+                np.multiply(src[:, off:off + length], col, out=head)
+            else:
+                np.multiply(src[:, off:off + length], col, out=term)
+                head += term
+    y = plan.requant(acc.reshape(c, n, hp * wp), out=_scratch("y", (c, n, hp * wp), np.int8))
+    return np.array(y.reshape(c, n, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3))
 
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
