@@ -7,6 +7,7 @@ no step moves it, all samples run at once (vectorized); otherwise sample by samp
 from __future__ import annotations
 
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -135,6 +136,21 @@ def _split(n: int, threads: int | None, per_sample: int = _MIN_CHUNK_ELEMENTS) -
     return [(int(a), int(b)) for a, b in zip(bounds[:-1], bounds[1:]) if b > a]
 
 
+_POOL: ThreadPoolExecutor | None = None
+_POOL_LOCK = threading.Lock()
+
+
+def _pool() -> ThreadPoolExecutor:
+    """The worker threads, kept for the process: a thread's start-up, and above all its first
+    touch of fresh kernel scratch buffers (page faults, see kernels._scratch), cost as much as
+    a small model's whole run."""
+    global _POOL
+    with _POOL_LOCK:
+        if _POOL is None:
+            _POOL = ThreadPoolExecutor(max_workers=7, thread_name_prefix="refint")
+        return _POOL
+
+
 def _run_batch(prog: Program, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
     env = _const_env(prog)
     env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
@@ -157,9 +173,10 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
         with _blas_limit(1):
             if len(chunks) == 1:
                 return _run_batch(prog, inputs, names, 0, n)
-            # numpy releases the GIL inside its kernels: sample chunks run in parallel threads
-            with ThreadPoolExecutor(len(chunks)) as pool:
-                parts = list(pool.map(lambda c: _run_batch(prog, inputs, names, *c), chunks))
+            # numpy releases the GIL inside its kernels: sample chunks run in parallel threads,
+            # the first one on this thread
+            futures = [_pool().submit(_run_batch, prog, inputs, names, *c) for c in chunks[1:]]
+            parts = [_run_batch(prog, inputs, names, *chunks[0])] + [f.result() for f in futures]
         return {k: np.concatenate([p[k] for p in parts]) for k in names}
     per_sample: list[dict[str, np.ndarray]] = []
     for i in range(n):
