@@ -284,3 +284,31 @@ def test_fc_float64_path_for_large_weights(rounding):
     acc = (x.astype(np.int64) - 5) @ w.astype(np.int64).T + b
     want = np.clip(np.vectorize(lambda v, o: int(mbqm(int(v), int(m[o]), int(s[o]), rounding)))(acc, np.arange(2)) - 1, -128, 127)
     assert np.array_equal(K.fc(x, w, b, m, s, p, rounding), want)
+
+
+AVGPOOL_CASES = [
+    dict(hw=(6, 6), k=[3, 3], strides=[1, 1], pads=[1, 1, 1, 1], cip=0),
+    dict(hw=(6, 6), k=[3, 3], strides=[1, 1], pads=[1, 1, 1, 1], cip=1),
+    dict(hw=(7, 9), k=[2, 3], strides=[2, 2], pads=[0, 1, 1, 0], cip=0),
+    dict(hw=(16, 16), k=[2, 2], strides=[2, 2], pads=[0, 0, 0, 0], cip=0),
+    dict(hw=(1, 50), k=[1, 50], strides=[1, 50], pads=[0, 0, 0, 0], cip=1),  # global
+    dict(hw=(6, 6), k=[6, 6], strides=[1, 1], pads=[0, 0, 0, 0], cip=1),  # global
+    dict(hw=(2, 200), k=[2, 100], strides=[1, 100], pads=[0, 0, 0, 0], cip=1),  # int32 window sums
+]
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("case", range(len(AVGPOOL_CASES)))
+@pytest.mark.parametrize("x_zp,y_zp", [(0, 0), (-128, 127), (127, -128), (5, -3)])
+def test_avgpool_table_equals_direct(case, rounding, x_zp, y_zp):
+    cfg = AVGPOOL_CASES[case]
+    kk = cfg["k"][0] * cfg["k"][1]
+    rng = np.random.default_rng(case + 17 * (x_zp + 128))
+    x = rng.integers(-128, 128, size=(3, 2) + cfg["hw"], dtype=np.int8)
+    x[0] = 127  # window sums at their extremes
+    x[1] = -128
+    ls = 20 if kk < 64 else 16
+    m, s = quantize_multipliers(0.7 / np.maximum(np.arange(kk + 1), 1) / 2.0 ** ls)
+    p = {"kernel": cfg["k"], "strides": cfg["strides"], "pads": cfg["pads"], "count_include_pad": cfg["cip"],
+         "x_zp": x_zp, "y_zp": y_zp, "left_shift": ls}
+    assert np.array_equal(K.avgpool(x, m, s, p, rounding), K._avgpool_direct(x, m, s, p, rounding))

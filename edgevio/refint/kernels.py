@@ -8,6 +8,7 @@ holds. Requantization is the exact integer arithmetic of edgevio.refint.arith.
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
@@ -34,9 +35,10 @@ def _scratch(tag: str, shape, dtype) -> np.ndarray:
     time): measured, as much time as the arithmetic on it. Distinct tags for temporaries that
     are alive at the same time.
     """
-    bufs = _WORK.__dict__.setdefault("bufs", {})
-    shape = tuple(int(d) for d in shape)
-    nbytes = int(np.prod(shape, dtype=np.int64)) * np.dtype(dtype).itemsize
+    bufs = getattr(_WORK, "bufs", None)
+    if bufs is None:
+        bufs = _WORK.bufs = {}
+    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
     buf = bufs.get(tag)
     if buf is None or buf.size < nbytes:
         buf = bufs[tag] = np.empty(max(nbytes, 1), dtype=np.uint8)
@@ -156,7 +158,8 @@ class _Requant:
             if self.mode == "fused":
                 # clip in float64 (the loop is forced), then the truncating cast to uint8
                 y = (np.empty(acc.shape, dtype=np.int8) if out is None else out).view(np.uint8)
-                np.clip(u, self.act_min + 128, self.act_max + 128, out=y, casting="unsafe", dtype=np.float64)
+                np.maximum(u, self.act_min + 128, out=u)
+                np.minimum(u, self.act_max + 128, out=y, casting="unsafe", dtype=np.float64)
                 y ^= 0x80
                 return y.view(np.int8)
             np.floor(u, out=u)
@@ -359,13 +362,15 @@ def _bits(x: np.ndarray) -> np.ndarray:
 
 def _lookup1(table: np.ndarray, x: np.ndarray) -> np.ndarray:
     """table[bits(x)] for an int8 x; table has 256 entries in bit-pattern order."""
-    return np.take(table, _bits(x))
+    idx = _scratch("idx", x.shape, np.intp)  # take() would convert any other index type
+    np.copyto(idx, _bits(x))
+    return np.take(table, idx)
 
 
 def _lookup2(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """table[bits(a), bits(b)] for int8 a, b broadcasting; table is (256, 256) in bit order."""
-    idx = np.empty(np.broadcast_shapes(a.shape, b.shape), dtype=np.uint16)
-    np.left_shift(_bits(a), np.uint16(8), out=idx, dtype=np.uint16)
+    idx = _scratch("idx", np.broadcast_shapes(a.shape, b.shape), np.intp)
+    np.left_shift(_bits(a), 8, out=idx, dtype=np.intp)
     np.bitwise_or(idx, _bits(b), out=idx)
     return np.take(table.reshape(-1), idx)
 
@@ -453,7 +458,56 @@ def maxpool(x, p):
     return taps.finish(y)
 
 
+def _avgpool_counts(x_hw, p, out_hw) -> np.ndarray:
+    """(Ho, Wo) number of taps counted at each output position."""
+    kh, kw = p["kernel"]
+    if p["count_include_pad"] or not any(p["pads"]):
+        return np.full(out_hw, kh * kw, dtype=np.int64)
+    ones = _pad4(np.ones((1, 1) + tuple(x_hw)), p["pads"], 0.0)
+    return sum(_tap(ones, i, j, out_hw, p["strides"], (1, 1)) for i in range(kh) for j in range(kw))[0, 0].astype(np.int64)
+
+
 def avgpool(x, multiplier, shift, p, rounding):
+    """The output is a function of the window sum S = sum (x - x_zp), an integer with
+    |S| <= 256 * taps, and of the position's tap count: a table of that function, built by
+    the direct kernel's own arithmetic (_rq) on every (count, S), gives exactly its values.
+    The window sums are exact in int16/int32 (every partial sum is bounded like S)."""
+    kh, kw = p["kernel"]
+    span = 256 * kh * kw
+    top, left, bottom, right = p["pads"]
+    out_hw = ((x.shape[2] + top + bottom - kh) // p["strides"][0] + 1,
+              (x.shape[3] + left + right - kw) // p["strides"][1] + 1)
+    count = _avgpool_counts(x.shape[2:], p, out_hw)
+    rows = np.unique(count)
+    if rows.size * (2 * span + 1) > (1 << 22) or not _is_int8(x):
+        return _avgpool_direct(x, multiplier, shift, p, rounding)
+    key = ("avgpool", rounding, span, int(p["left_shift"]), int(p["y_zp"]), tuple(rows.tolist()),
+           multiplier.tobytes(), shift.tobytes())
+
+    def build():
+        grid = np.arange(-span, span + 1, dtype=np.float64)[None, :]
+        y = _rq(grid, multiplier[rows][:, None], shift[rows][:, None], rounding, p["left_shift"])
+        return _clamp8(y + p["y_zp"]).reshape(-1)
+
+    table = _table(key, build)
+    sdt = np.int16 if span < (1 << 15) else np.int32
+    xs = _pad4(x.astype(sdt) - np.array(p["x_zp"], dtype=sdt), p["pads"], 0)
+    if not any(p["pads"]) and out_hw == (1, 1):
+        total = xs[:, :, :kh, :kw].sum(axis=(2, 3), keepdims=True, dtype=sdt)  # a global pool
+    else:
+        taps = _Taps(xs, (kh, kw), p["strides"], (1, 1))
+        total = None
+        for _, _, view in taps:
+            total = view.copy() if total is None else np.add(total, view, out=total)
+        total = taps.finish(total)
+    # index of (count, S): row of the position's count, then S + span
+    base = (np.searchsorted(rows, count) * (2 * span + 1) + span).astype(np.intp)
+    idx = _scratch("idx", total.shape, np.intp)
+    np.add(total, base, out=idx)
+    return np.take(table, idx)
+
+
+def _avgpool_direct(x, multiplier, shift, p, rounding):
     kh, kw = p["kernel"]
     xs = _pad4(x.astype(np.float64) - p["x_zp"], p["pads"], 0.0)
     out_hw = _out_size(xs, (kh, kw), p["strides"], (1, 1))
