@@ -6,6 +6,7 @@ no step moves it, all samples run at once (vectorized); otherwise sample by samp
 
 from __future__ import annotations
 
+import math
 import os
 import threading
 from concurrent.futures import ThreadPoolExecutor
@@ -166,7 +167,7 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
     n = check_inputs(prog, inputs)
     if is_batch_vectorizable(prog):
         names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
-        per_sample = sum(t.size for t in prog.tensors.values() if t.kind != "const")
+        per_sample = sum(math.prod(t.shape) for t in prog.tensors.values() if t.kind != "const")
         chunks = _split(n, threads, per_sample)
         # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
         # several times slower than one thread (measured), and fight the chunk threads.
