@@ -312,3 +312,17 @@ def test_avgpool_table_equals_direct(case, rounding, x_zp, y_zp):
     p = {"kernel": cfg["k"], "strides": cfg["strides"], "pads": cfg["pads"], "count_include_pad": cfg["cip"],
          "x_zp": x_zp, "y_zp": y_zp, "left_shift": ls}
     assert np.array_equal(K.avgpool(x, m, s, p, rounding), K._avgpool_direct(x, m, s, p, rounding))
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_elementwise_tables_with_a_single_value_operand(rounding):
+    pa, pm = EDGE_ADD[1], {"a_zp": 3, "b_zp": -9, "y_zp": 2, "left_shift": 14, "y_mult": 1300000000,
+                           "y_shift": -20, "act_min": -128, "act_max": 127}
+    x = np.broadcast_to(ALL8, (3, 256)).copy()
+    for v in (-128, -1, 0, 127):
+        c = np.array([v], dtype=np.int8)
+        for got, want in [(K.add_sub(x, c, pa, rounding, True), K._add_sub_direct(x, c, pa, rounding, True)),
+                          (K.add_sub(c, x, pa, rounding), K._add_sub_direct(c, x, pa, rounding)),
+                          (K.mul(x, c.reshape(1, 1), pm, rounding), K._mul_direct(x, c.reshape(1, 1), pm, rounding)),
+                          (K.mul(c, x, pm, rounding), K._mul_direct(c, x, pm, rounding))]:
+            assert got.shape == want.shape and np.array_equal(got, want)

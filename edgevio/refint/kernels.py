@@ -369,7 +369,13 @@ def _lookup1(table: np.ndarray, x: np.ndarray) -> np.ndarray:
 
 def _lookup2(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """table[bits(a), bits(b)] for int8 a, b broadcasting; table is (256, 256) in bit order."""
-    idx = _scratch("idx", np.broadcast_shapes(a.shape, b.shape), np.intp)
+    shape = np.broadcast_shapes(a.shape, b.shape)
+    # one operand a single value (a scalar const): one row or column of the table
+    if b.size == 1 and a.shape == shape:
+        return _lookup1(np.ascontiguousarray(table[:, _bits(b).item()]), a)
+    if a.size == 1 and b.shape == shape:
+        return _lookup1(table[_bits(a).item()], b)
+    idx = _scratch("idx", shape, np.intp)
     np.left_shift(_bits(a), 8, out=idx, dtype=np.intp)
     np.bitwise_or(idx, _bits(b), out=idx)
     return np.take(table.reshape(-1), idx)
