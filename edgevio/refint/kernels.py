@@ -497,15 +497,39 @@ def avgpool(x, multiplier, shift, p, rounding):
 
     table = _table(key, build)
     sdt = np.int16 if span < (1 << 15) else np.int32
-    xs = _pad4(x.astype(sdt) - np.array(p["x_zp"], dtype=sdt), p["pads"], 0)
+    n, c, h, w = x.shape
+    (sh, sw), (ho, wo) = p["strides"], out_hw
+    xs = _scratch("pad", (n, c, h + top + bottom, w + left + right), sdt)
+    if any(p["pads"]):
+        xs.fill(0)  # padded taps add nothing to S
+    np.subtract(x, p["x_zp"], out=xs[:, :, top:top + h, left:left + w], dtype=sdt)
     if not any(p["pads"]) and out_hw == (1, 1):
         total = xs[:, :, :kh, :kw].sum(axis=(2, 3), keepdims=True, dtype=sdt)  # a global pool
+    elif (sh, sw) == (1, 1):
+        # taps as offsets into the whole flattened padded batch (one long row); positions
+        # whose window crosses a plane's edge read other real values or padding, so their
+        # junk sums stay within +-span (valid table indices), and are cropped at the end
+        hp, wp = xs.shape[2:]
+        flat = xs.reshape(-1)
+        length = flat.size - ((kh - 1) * wp + (kw - 1))
+        acc = _scratch("sum", (n * c, hp * wp), sdt)
+        tail, head = acc.reshape(-1)[length:], acc.reshape(-1)[:length]
+        tail[...] = 0
+        for i in range(kh):
+            for j in range(kw):
+                tap = flat[i * wp + j:i * wp + j + length]
+                np.copyto(head, tap) if i == j == 0 else np.add(head, tap, out=head)
+        full_base = np.full((hp, wp), span, dtype=np.intp)  # junk positions: row 0, any S
+        full_base[:ho, :wo] = np.searchsorted(rows, count) * (2 * span + 1) + span
+        idx = _scratch("idx", acc.shape, np.intp)
+        np.add(acc, full_base.reshape(-1), out=idx)
+        return np.take(table, idx).reshape(n, c, hp, wp)[:, :, :ho, :wo]
     else:
-        taps = _Taps(xs, (kh, kw), p["strides"], (1, 1))
-        total = None
-        for _, _, view in taps:
-            total = view.copy() if total is None else np.add(total, view, out=total)
-        total = taps.finish(total)
+        total = _scratch("sum", (n, c, ho, wo), sdt)
+        for i in range(kh):
+            for j in range(kw):
+                tap = _tap(xs, i, j, out_hw, (sh, sw), (1, 1))
+                np.copyto(total, tap) if i == j == 0 else np.add(total, tap, out=total)
     # index of (count, S): row of the position's count, then S + span
     base = (np.searchsorted(rows, count) * (2 * span + 1) + span).astype(np.intp)
     idx = _scratch("idx", total.shape, np.intp)
