@@ -296,7 +296,8 @@ AVGPOOL_CASES = [
     dict(hw=(2, 200), k=[2, 100], strides=[1, 100], pads=[0, 0, 0, 0], cip=1),  # int32 window sums
     dict(hw=(5, 7), k=[2, 3], strides=[1, 1], pads=[0, 0, 0, 0], cip=0),
     dict(hw=(4, 5), k=[3, 2], strides=[1, 1], pads=[2, 0, 1, 1], cip=1),
-    dict(hw=(1, 40), k=[1, 150], strides=[1, 1], pads=[0, 60, 0, 60], cip=0),  # int32, stride 1
+    dict(hw=(1, 40), k=[1, 150], strides=[1, 1], pads=[0, 60, 0, 60], cip=1),  # int32, stride 1
+    dict(hw=(1, 40), k=[1, 150], strides=[1, 1], pads=[0, 60, 0, 60], cip=0),  # table too large: direct
 ]
 
 

@@ -26,6 +26,7 @@ def _rq(v: np.ndarray, multiplier, shift, rounding: str, left_shift: int = 0) ->
 
 
 _WORK = threading.local()
+_SCRATCH_MAX = 1 << 26  # bytes
 
 
 def _scratch(tag: str, shape, dtype) -> np.ndarray:
@@ -35,10 +36,12 @@ def _scratch(tag: str, shape, dtype) -> np.ndarray:
     time): measured, as much time as the arithmetic on it. Distinct tags for temporaries that
     are alive at the same time.
     """
+    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
+    if nbytes > _SCRATCH_MAX:  # not kept: a huge batch must not pin its memory
+        return np.empty(shape, dtype=dtype)
     bufs = getattr(_WORK, "bufs", None)
     if bufs is None:
         bufs = _WORK.bufs = {}
-    nbytes = math.prod(shape) * np.dtype(dtype).itemsize
     buf = bufs.get(tag)
     if buf is None or buf.size < nbytes:
         buf = bufs[tag] = np.empty(max(nbytes, 1), dtype=np.uint8)
@@ -344,7 +347,7 @@ def _table(key, build):
     """Cached table for `key`, built once by `build()`. Racing threads build equal tables."""
     table = _TABLES.get(key)
     if table is None:
-        if len(_TABLES) > 4096:
+        if len(_TABLES) > 512:  # bounded: tables are 64 KiB (pairs), at most 1 MiB (avgpool)
             _TABLES.clear()
         table = _TABLES[key] = build()
     return table
@@ -485,7 +488,7 @@ def avgpool(x, multiplier, shift, p, rounding):
               (x.shape[3] + left + right - kw) // p["strides"][1] + 1)
     count = _avgpool_counts(x.shape[2:], p, out_hw)
     rows = np.unique(count)
-    if rows.size * (2 * span + 1) > (1 << 22) or not _is_int8(x):
+    if rows.size * (2 * span + 1) > (1 << 20) or not _is_int8(x):
         return _avgpool_direct(x, multiplier, shift, p, rounding)
     key = ("avgpool", rounding, span, int(p["left_shift"]), int(p["y_zp"]), tuple(rows.tolist()),
            multiplier.tobytes(), shift.tobytes())
