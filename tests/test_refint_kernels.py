@@ -330,3 +330,19 @@ def test_elementwise_tables_with_a_single_value_operand(rounding):
                           (K.mul(x, c.reshape(1, 1), pm, rounding), K._mul_direct(x, c.reshape(1, 1), pm, rounding)),
                           (K.mul(c, x, pm, rounding), K._mul_direct(c, x, pm, rounding))]:
             assert got.shape == want.shape and np.array_equal(got, want)
+
+
+@pytest.mark.parametrize("rows", [5, 6000])  # both clip implementations (small / large arrays)
+@pytest.mark.parametrize("y_zp,act", [(-128, (-128, 127)), (127, (-128, 127)), (3, (-20, 60))])
+def test_fused_requant_large_arrays_equal_vectorized_integer_path(rows, y_zp, act):
+    rng = np.random.default_rng(rows + y_zp + 200)
+    bound = (1 << 21) - 1
+    acc = rng.integers(-(1 << 20), 1 << 20, size=(rows, 3))
+    acc[0] = [0, (1 << 20) - 1, -(1 << 20)]
+    m = np.array([1 << 30, (1 << 31) - 1, 1518500250], dtype=np.int32)
+    s = np.array([-1, -13, -20], dtype=np.int32)
+    bias = np.array([0, -4000, 3999], dtype=np.int64)
+    p = {"y_zp": y_zp, "act_min": act[0], "act_max": act[1]}
+    got = K._requant_acc(acc.astype(np.float32), bias, m, s, p, "single", bound, (3,))
+    want = np.clip(mbqm(acc + bias, m.astype(np.int64), s.astype(np.int64), "single") + y_zp, *act)
+    assert np.array_equal(got.astype(np.int64), want)

@@ -161,8 +161,12 @@ class _Requant:
             if self.mode == "fused":
                 # clip in float64 (the loop is forced), then the truncating cast to uint8
                 y = (np.empty(acc.shape, dtype=np.int8) if out is None else out).view(np.uint8)
-                np.maximum(u, self.act_min + 128, out=u)
-                np.minimum(u, self.act_max + 128, out=y, casting="unsafe", dtype=np.float64)
+                lo, hi = self.act_min + 128, self.act_max + 128
+                if u.size >= (1 << 14):  # one pass; np.clip's wrapper costs ~6 us a call
+                    np.clip(u, lo, hi, out=y, casting="unsafe", dtype=np.float64)
+                else:
+                    np.maximum(u, lo, out=u)
+                    np.minimum(u, hi, out=y, casting="unsafe", dtype=np.float64)
                 y ^= 0x80
                 return y.view(np.int8)
             np.floor(u, out=u)
