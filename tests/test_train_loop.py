@@ -131,6 +131,8 @@ def test_cli_model_args_reach_the_checkpoint_and_export(tmp_path):
     assert r.exit_code == 0, r.output
     kw = load_checkpoint(ck)["kwargs"]
     assert kw["ff_dim"] == 16 and tuple(kw["mlp_dims"]) == (16, 8) and kw["residual_pose"] == "body"
+    # the rotation prior's window spacing is the data contract's, recorded like the other kwargs
+    assert kw["gyro_prior"] is True and kw["stride"] == 10 and kw["rate_hz"] == 200.0
     report = ex.export(str(ck), tmp_path / "m.onnx")
     assert report["max_abs_diff"] <= 1e-4
 

@@ -1,5 +1,6 @@
 """The model zoo: every model builds and runs, the seed papers' sizes are reproduced."""
 
+import numpy as np
 import pytest
 import torch
 
@@ -115,7 +116,9 @@ def test_csa_mixes_the_whole_window():
 
 @pytest.mark.parametrize("mode", ["world", "body"])
 def test_residual_pose_reads_back_the_previous_pose(mode):
-    model = zoo.get("seed000_csa_mcu", residual_pose=mode).eval()
+    # random accelerometer rows: no complementary-filter term here ("world" ignores it anyway)
+    model = zoo.get("seed000_csa_mcu", residual_pose=mode, tilt_gain=0.0).eval()
+    assert model.gyro_prior == (mode == "body")
     last = [model.head[-1]] if mode == "world" else [model.pos_out, model.rot_out]
     for layer in last:
         for p in layer.parameters():
@@ -125,6 +128,7 @@ def test_residual_pose_reads_back_the_previous_pose(mode):
     prev = torch.tensor([1.0, -2.0, 0.5, 0.0, 0.0, 0.6, 0.8])
     x = torch.randn(1, 50, 17)
     x[:, :, -7:] = prev
+    x[:, :, 4:7] = 0.0  # no rotation rate: the gyro prior's increment is the identity
     with torch.no_grad():
         out = model.forward_raw((x - mean) / scale)
     assert torch.allclose(out[0], prev, atol=1e-5)
@@ -132,12 +136,13 @@ def test_residual_pose_reads_back_the_previous_pose(mode):
 
 def test_body_residual_composes_the_rotation_increment():
     """q = q_prev * r: a body-frame increment about z turns the previous attitude about body z."""
-    model = zoo.get("seed000_csa_mcu").eval()
+    model = zoo.get("seed000_csa_mcu", tilt_gain=0.0).eval()
     assert model.residual_pose == "body"
     torch.nn.init.zeros_(model.rot_out.weight)
     with torch.no_grad():
         model.rot_out.bias.copy_(torch.tensor([0.0, 0.0, 0.1, 0.0]))   # r = (0, 0, 0.1, 1)
     x = torch.randn(1, 50, 17)
+    x[:, :, 4:7] = 0.0                                                   # gyro prior: identity
     q_prev = torch.tensor([0.5, 0.5, 0.5, 0.5])                          # 120 deg about (1,1,1)
     x[:, :, -4:] = q_prev
     with torch.no_grad():
@@ -146,6 +151,121 @@ def test_body_residual_composes_the_rotation_increment():
 
     expected = _quat_mul(q_prev[None], torch.tensor([[0.0, 0.0, 0.1, 1.0]]))[0]
     assert torch.allclose(q, expected, atol=1e-6)
+
+
+def test_gyro_prior_is_the_first_order_increment_of_the_last_stride():
+    """Zero correction: q = q_prev * [0.5 dt integral of w over the last stride, 1] through any scaler."""
+    from edgevio.train.noise import _quat_mul
+
+    assert zoo.get("seed000_csa_mcu").gyro_prior
+    model = zoo.get("seed000_csa_mcu", tilt_gain=0.0).eval()
+    assert model.gyro_prior and (model.stride, model.rate_hz) == (10, 200.0)
+    torch.manual_seed(0)
+    mean, scale = torch.randn(17), torch.rand(17) + 0.5
+    model.set_input_scaler(mean, scale)
+    x = torch.randn(1, 50, 17)
+    x[:, :, 4:7] = 5.0 * torch.randn(1, 50, 3)     # rows before the last stride must not count
+    x[:, -11:, 4:7] = torch.tensor([0.3, -0.5, 0.8])
+    x[:, -1, 4:7] = torch.tensor([0.5, -0.3, 0.4])   # trapezoid: the end rows count half
+    x[:, -11, 4:7] = torch.tensor([0.1, -0.7, 1.2])
+    q_prev = torch.nn.functional.normalize(torch.tensor([0.1, -0.4, 0.3, 0.8]), dim=0)
+    x[:, :, -4:] = q_prev
+    with torch.no_grad():
+        q = model.forward_raw((x - mean) / scale)[0, 3:]
+    integral = (torch.tensor([0.3, -0.5, 0.8]) * 9 + 0.5 * (torch.tensor([0.5, -0.3, 0.4])
+                                                           + torch.tensor([0.1, -0.7, 1.2]))) / 200.0
+    expected = _quat_mul(q_prev[None], torch.cat([0.5 * integral, torch.ones(1)])[None])[0]
+    assert torch.allclose(q, expected, atol=1e-6)
+    # the contract's spacing is a constructor argument: stride 5 at 100 Hz
+    other = zoo.get("seed000_csa_mcu", stride=5, rate_hz=100.0)
+    taps = other.gyro_taps[0, 0]
+    assert torch.allclose(taps[-6:], torch.tensor([0.5, 1, 1, 1, 1, 0.5]) * 0.005) and taps[:-6].abs().sum() == 0
+
+
+def test_gyro_prior_follows_noiseless_synthetic_rotation():
+    """On exact gyro readings the prior alone turns the true previous attitude into the target's."""
+    from edgevio.data import geometry
+    from edgevio.data.windows import StandardScaler, seed000_dataset
+
+    d = seed000_dataset(1, seed=3, duration_s=3.0, imu_noise=None)
+    model = zoo.get("seed000_csa_mcu", tilt_gain=0.0).eval()
+    torch.nn.init.zeros_(model.rot_out.weight)
+    scaler = StandardScaler().fit(d["inputs"])
+    model.set_input_scaler(scaler.mean, scaler.scale)
+    with torch.no_grad():
+        raw = model.forward_raw(torch.from_numpy(scaler.transform(d["inputs"]))).double().numpy()
+    q = geometry.quat_normalize(raw[:, 3:])
+    dot = np.abs((q * d["targets"][:, 3:].astype(np.float64)).sum(-1)).clip(max=1.0)
+    err_deg = np.degrees(2 * np.arccos(dot))
+    step_deg = np.degrees(2 * np.arccos(np.abs((d["prev_pose"][:, 3:] * d["targets"][:, 3:]).sum(-1)).clip(max=1.0)))
+    assert step_deg.max() > 0.5 and err_deg.max() < 0.02 * step_deg.max()
+
+
+def test_imu_rotation_correction_does_not_see_the_previous_pose():
+    """The MCU variant's rotation correction branch reads the IMU and event channels only."""
+    model = zoo.get("seed000_csa_mcu", rot_correction="imu").eval()
+    torch.manual_seed(0)
+    for p in model.rot_out.parameters():
+        torch.nn.init.normal_(p)
+    x = torch.randn(2, 50, 17)
+    y = x.clone()
+    y[:, :, -7:] += torch.randn(2, 1, 7)
+
+    def correction(w):
+        return model.rot_out(model.rot_branch(torch.nn.functional.conv1d(w.transpose(1, 2), model.imu_pick_weight)))
+
+    with torch.no_grad():
+        assert torch.equal(correction(x), correction(y))
+        z = x.clone()
+        z[:, :, 4] += 1.0
+        assert not torch.equal(correction(x), correction(z))
+
+
+def test_bilinear_forms_are_the_cross_product_and_the_body_up_axis():
+    from edgevio.data import geometry
+    from edgevio.zoo.blocks import BODY_UP_TERMS, CROSS_TERMS, BilinearForm
+
+    torch.manual_seed(0)
+    a, b = torch.randn(5, 3), torch.randn(5, 3)
+    assert torch.allclose(BilinearForm(3, 3, 3, CROSS_TERMS)(a, b), torch.linalg.cross(a, b), atol=1e-6)
+    q = torch.nn.functional.normalize(torch.randn(5, 4), dim=1)
+    up = geometry.quat_rotate(geometry.quat_conj(q.double().numpy()), np.tile([0.0, 0.0, 1.0], (5, 1)))
+    assert np.allclose(BilinearForm(4, 4, 3, BODY_UP_TERMS)(q, q).numpy(), up, atol=1e-6)
+
+
+def test_tilt_term_turns_the_up_axis_toward_the_measured_specific_force():
+    """tilt_gain adds 0.5 * gain * (mean f / g) x (R(q_prev)^T e_z) to the increment's vector part."""
+    from edgevio.data import geometry
+
+    model = zoo.get("seed000_csa_mcu", tilt_gain=0.01).eval()
+    torch.manual_seed(1)
+    mean, scale = torch.randn(17), torch.rand(17) + 0.5
+    model.set_input_scaler(mean, scale)
+    x = torch.randn(3, 50, 17)
+    q = torch.nn.functional.normalize(torch.randn(3, 4), dim=1)
+    x[:, :, -4:] = q[:, None]
+    with torch.no_grad():
+        t = model._tilt_increment(((x - mean) / scale).transpose(1, 2), q).double().numpy()
+    f = x[:, :, 7:10].double().mean(1).numpy() / 9.81
+    up = geometry.quat_rotate(geometry.quat_conj(q.double().numpy()), np.tile([0.0, 0.0, 1.0], (3, 1)))
+    assert np.allclose(t[:, :3], 0.005 * np.cross(f, up), atol=1e-7) and np.all(t[:, 3] == 0)
+    # at rest and level the measured and predicted up axes agree: no tilt correction
+    x[:, :, 7:10] = torch.tensor([0.0, 0.0, 9.81])
+    x[:, :, -4:] = torch.tensor([0.0, 0.0, 0.6, 0.8])  # a yaw only
+    with torch.no_grad():
+        t = model._tilt_increment(((x - mean) / scale).transpose(1, 2), x[:, 0, -4:])
+    assert t.abs().max() < 1e-6
+
+
+def test_rotation_increment_options_are_checked():
+    with pytest.raises(ValueError, match="tilt_gain needs gyro_prior"):
+        zoo.get("seed000_csa_mcu", gyro_prior=False)
+    with pytest.raises(ValueError, match="stride"):
+        zoo.get("seed000_csa_mcu", stride=50)
+    with pytest.raises(ValueError, match="rot_correction"):
+        zoo.get("seed000_csa_mcu", rot_correction="gyro")
+    world = zoo.get("seed000_csa_mcu", residual_pose="world")  # no body increment: options unused
+    assert not world.gyro_prior and world.tilt_gain == 0.0 and not hasattr(world, "rot_branch")
 
 
 def test_seed001_decision_skips_the_visual_encoder():

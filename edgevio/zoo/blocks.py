@@ -153,6 +153,39 @@ class QuaternionProduct(nn.Module):
         return f(f(a, self.spread_a) * f(b, self.spread_b), self.combine)
 
 
+class BilinearForm(nn.Module):
+    """out_k = sum over terms (k, i, j, c) of c * a_i * b_j for (B, n) vectors, from NPU ops only.
+
+    The QuaternionProduct pattern for any bilinear map (cross products, quadratic forms
+    such as a rotation matrix row of a quaternion): two constant spreading Gemms, one Mul of
+    two runtime tensors of equal shape, one constant combining Gemm.
+    """
+
+    def __init__(self, n_a: int, n_b: int, n_out: int, terms):
+        super().__init__()
+        terms = list(terms)
+        spread_a, spread_b = torch.zeros(len(terms), n_a), torch.zeros(len(terms), n_b)
+        combine = torch.zeros(n_out, len(terms))
+        for slot, (out, i, j, c) in enumerate(terms):
+            spread_a[slot, i] = 1.0
+            spread_b[slot, j] = 1.0
+            combine[out, slot] = float(c)
+        self.register_buffer("spread_a", spread_a)
+        self.register_buffer("spread_b", spread_b)
+        self.register_buffer("combine", combine)
+
+    def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        f = nn.functional.linear
+        return f(f(a, self.spread_a) * f(b, self.spread_b), self.combine)
+
+
+# (output, i, j, coefficient) terms for BilinearForm:
+CROSS_TERMS = [(0, 1, 2, 1), (0, 2, 1, -1), (1, 2, 0, 1), (1, 0, 2, -1), (2, 0, 1, 1), (2, 1, 0, -1)]
+# R(q)^T e_z for a unit xyzw quaternion q (a = b = q): the world up axis in the body frame.
+BODY_UP_TERMS = [(0, 0, 2, 2), (0, 3, 1, -2), (1, 1, 2, 2), (1, 3, 0, 2),
+                 (2, 3, 3, 1), (2, 0, 0, -1), (2, 1, 1, -1), (2, 2, 2, 1)]
+
+
 class ChannelGate(nn.Module):
     """CBAM channel attention: sigmoid(MLP(avgpool F) + MLP(maxpool F)) (seed 001 eq. 1)."""
 

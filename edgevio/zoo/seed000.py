@@ -17,6 +17,38 @@ residual_pose (not in the paper; the MCU variant uses "body"): the network outpu
 correction of the previous pose read back from its own input by constant convs, instead of
 the absolute pose: "world" adds it to [p, q]; "body" adds it to p and composes q_prev with a
 body-frame increment. Both keep the output absolute and the graph NPU-legal.
+
+gyro_prior, tilt_gain, rot_correction (not in the paper; the MCU variant's rotation, "body"
+mode only, the other modes ignore them). The body-frame increment starts from the physics instead of from the identity:
+
+  gyro_prior: between consecutive windows (`stride` samples at `rate_hz`: the data
+    contract's 10 at 200 Hz) the attitude turns by the gyro integral over the last `stride`
+    intervals of the window; its first-order quaternion is [0.5 * dt * sum w, 1], the sum
+    by the trapezoid rule over the last stride + 1 rows (as the dead-reckoning baseline
+    integrates). A constant 1x1 Conv picks the gyro channels and undoes the input scaler
+    (weights = scaler scale, bias = scaler mean, derived by set_input_scaler as for the
+    previous-pose picks), then a constant depthwise Conv of kernel length T holds 0.5 * dt
+    * the trapezoid taps (0 on the earlier rows): 4 * (C + T) constants, where one dense
+    (4, C, T) conv would store 4 * C * T, nearly all zero.
+  tilt_gain: a complementary-filter term, 0.5 * gain * (f / g) x (R(q_prev)^T e_z) with f
+    the window's mean specific force: roll and pitch are observable through gravity, yaw
+    is not (the term has no component about the up axis). Constant pick conv + average
+    pooling for f, Gemm/Mul-only bilinear forms (blocks.BilinearForm) for the up axis and
+    the cross product. The MCU variant's gain 0.003 was chosen on training sequences
+    (physics alone, no network, 7 training sequences of seed 0: ARE 1.59 deg at gain 0,
+    1.46 at 0.002, 1.45 at 0.003, 1.50 at 0.005).
+  rot_correction: the learned, zero-initialized correction added to the increment comes
+    from the head ("head") or from a small branch of its own ("imu": constant pick of the
+    IMU and event channels, 1x1 conv + ReLU, max pooling, Linear) that never sees the
+    previous-pose channels. Training perturbs exactly those channels (exposure-bias
+    noise of 2 deg against clean targets); a head correction learns to undo that noise
+    and, in the noise-free rollout, drifts (held-out ARE, seed 0: "head" 1.88 / 1.67 deg
+    without / with the tilt term, "imu" 1.35 / 1.17; dead reckoning 1.34), while the "imu"
+    branch only learns what the IMU and events predict.
+
+The output is q_prev + q_prev * d with d the increment minus the identity: the same value
+as q_prev * (identity + d), but the small increment keeps its own tensor (its own int8
+scale) apart from the unit w.
 """
 
 from __future__ import annotations
@@ -24,10 +56,13 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from edgevio.zoo.blocks import ConvSelfAttention, EncoderBlock, QuaternionProduct, SoftmaxSelfAttention
+from edgevio.zoo.blocks import (BODY_UP_TERMS, CROSS_TERMS, BilinearForm, ConvSelfAttention, EncoderBlock,
+                                QuaternionProduct, SoftmaxSelfAttention)
 from edgevio.zoo.postprocess import QUAT_EPS, normalize_pose
 
 PAPER_MLP = (128, 96, 128, 256, 128, 32, 96)
+GYRO_CHANNELS = slice(4, 7)  # gx, gy, gz in the window's channel order (edgevio.data.windows)
+ACCEL_CHANNELS = slice(7, 10)
 
 
 class Seed000VIO(nn.Module):
@@ -42,7 +77,9 @@ class Seed000VIO(nn.Module):
                  positional_encoding: bool = True, dropout: float = 0.2,
                  mlp_dropout: float = 0.3, use_batch_norm: bool = True,
                  attention: str = "csa", num_heads: int = 2, eps: float = QUAT_EPS,
-                 residual_pose: bool | str = False):
+                 residual_pose: bool | str = False, gyro_prior: bool = False,
+                 stride: int = 10, rate_hz: float = 200.0, rot_correction: str = "head",
+                 rot_correction_dim: int = 16, tilt_gain: float = 0.0, gravity: float = 9.81):
         super().__init__()
         if attention not in ("csa", "softmax"):
             raise ValueError(f"attention must be 'csa' or 'softmax', got {attention!r}")
@@ -80,17 +117,59 @@ class Seed000VIO(nn.Module):
         if mode not in ("none", "world", "body"):
             raise ValueError(f"residual_pose must be none, world or body, got {residual_pose!r}")
         self.residual_pose = mode
+        # The rotation-increment options shape the "body" increment; the other modes have
+        # none, so they ignore them (one override, residual_pose=world, switches the MCU entry).
+        body = mode == "body"
+        if not 1 <= stride < seq_len or rate_hz <= 0:
+            raise ValueError(f"need 1 <= stride < seq_len and rate_hz > 0, got stride {stride}, rate_hz {rate_hz}")
+        if rot_correction not in ("head", "imu"):
+            raise ValueError(f"rot_correction must be head or imu, got {rot_correction!r}")
+        if body and tilt_gain and not gyro_prior:
+            raise ValueError("tilt_gain needs gyro_prior")
+        self.gyro_prior, self.stride, self.rate_hz = bool(gyro_prior) and body, int(stride), float(rate_hz)
+        self.rot_correction = rot_correction if body else "head"
+        self.tilt_gain, self.gravity = (float(tilt_gain) if body else 0.0), float(gravity)
         self.head = nn.Sequential(*layers)
         if mode == "body":
             # Position: world-frame correction; orientation: q = q_prev * r with r a
             # body-frame increment, which is (nearly) linear in the gyro samples, where an
             # additive world-frame correction is bilinear in q_prev and the gyro.
             self.pos_out = nn.Linear(width, 3)
-            self.rot_out = nn.Linear(width, 4)
+            if self.rot_correction == "imu":
+                # A branch of its own that sees the IMU and event channels only: the
+                # previous-pose channels are what training perturbs (exposure-bias noise),
+                # and a correction that sees them learns to undo a noise that the rollout
+                # does not have. Constant 1x1 pick conv of the first C - 7 channels, a 1x1
+                # conv + ReLU, max pooling over the window.
+                n_imu = in_channels - 7
+                pick = torch.zeros(n_imu, in_channels, 1)
+                pick[torch.arange(n_imu), torch.arange(n_imu), 0] = 1.0
+                self.register_buffer("imu_pick_weight", pick)
+                self.rot_branch = nn.Sequential(nn.Conv1d(n_imu, rot_correction_dim, 1), nn.ReLU(),
+                                                nn.MaxPool1d(seq_len), nn.Flatten())
+                self.rot_out = nn.Linear(rot_correction_dim, 4)
+            else:
+                self.rot_out = nn.Linear(width, 4)
             nn.init.zeros_(self.rot_out.weight)
             nn.init.zeros_(self.rot_out.bias)
             self.register_buffer("identity_quat", torch.tensor([0.0, 0.0, 0.0, 1.0]))
             self.quat_product = QuaternionProduct()
+            if self.gyro_prior:
+                # Channels x, y, z of the increment's vector part; channel w stays 0 (the
+                # unit w is the q_prev term of the output sum).
+                self.register_buffer("gyro_pick_weight", torch.zeros(4, in_channels, 1))
+                self.register_buffer("gyro_pick_bias", torch.zeros(4))
+                self.register_buffer("gyro_taps", torch.zeros(4, 1, seq_len))
+                self.gyro_taps[:3, 0] = (0.5 / self.rate_hz) * self._trapezoid_taps()
+                self._set_gyro_pick([0.0] * 3, [1.0] * 3)
+            if self.tilt_gain:
+                self.register_buffer("accel_pick_weight", torch.zeros(3, in_channels, 1))
+                self.register_buffer("accel_pick_bias", torch.zeros(3))
+                self._set_accel_pick([0.0] * 3, [1.0] * 3)
+                self.body_up = BilinearForm(4, 4, 3, BODY_UP_TERMS)
+                # 0.5 * gain folded into the combining weights; row w of the increment is 0.
+                self.tilt_cross = BilinearForm(3, 3, 4, [(k, i, j, 0.5 * self.tilt_gain * c)
+                                                         for k, i, j, c in CROSS_TERMS])
         else:
             self.head.append(nn.Linear(width, 7))
         if mode != "none":
@@ -107,14 +186,62 @@ class Seed000VIO(nn.Module):
         """Tell a residual-pose model how its pose channels were standardized."""
         if self.residual_pose == "none":
             return
-        mean = torch.as_tensor(mean, dtype=torch.float32)[-7:]
-        scale = torch.as_tensor(scale, dtype=torch.float32)[-7:]
+        full_mean = torch.as_tensor(mean, dtype=torch.float64)
+        full_scale = torch.as_tensor(scale, dtype=torch.float64)
+        mean, scale = full_mean.to(torch.float32)[-7:], full_scale.to(torch.float32)[-7:]
         for part, lo, hi in (("pos", 0, 3), ("quat", 3, 7)):
             w = getattr(self, f"prev_{part}_weight")
             new = torch.zeros_like(w)
             new[torch.arange(hi - lo), self.in_channels - 7 + lo + torch.arange(hi - lo), 0] = scale[lo:hi]
             w.copy_(new)
             getattr(self, f"prev_{part}_bias").copy_(mean[lo:hi])
+        if self.gyro_prior:
+            self._set_gyro_pick(full_mean[GYRO_CHANNELS], full_scale[GYRO_CHANNELS])
+        if self.tilt_gain:
+            self._set_accel_pick(full_mean[ACCEL_CHANNELS], full_scale[ACCEL_CHANNELS])
+
+    def _set_accel_pick(self, mean, scale) -> None:
+        # Specific force in units of g: (scaled * scale + mean) / gravity.
+        w = torch.zeros(3, self.in_channels, 1)
+        b = torch.zeros(3)
+        for axis, ch in enumerate(range(ACCEL_CHANNELS.start, ACCEL_CHANNELS.stop)):
+            w[axis, ch, 0] = float(scale[axis]) / self.gravity
+            b[axis] = float(mean[axis]) / self.gravity
+        self.accel_pick_weight.copy_(w)
+        self.accel_pick_bias.copy_(b)
+
+    def _tilt_increment(self, xt: torch.Tensor, q_prev: torch.Tensor) -> torch.Tensor:
+        """(B, 4) 0.5 * gain * (mean specific force / g) x (up axis in the body frame of q_prev), w = 0.
+
+        The complementary-filter term: it turns the attitude so that its predicted up axis
+        moves toward the measured specific force (roll and pitch are observable through
+        gravity; yaw is not, and the cross product has no component about the up axis).
+        """
+        f = nn.functional.conv1d(xt, self.accel_pick_weight, self.accel_pick_bias)
+        f = torch.flatten(nn.functional.avg_pool1d(f, self.seq_len), 1)
+        return self.tilt_cross(f, self.body_up(q_prev, q_prev))
+
+    def _trapezoid_taps(self) -> torch.Tensor:
+        """(T,) weights of the last `stride` intervals: 1/2, 1, ..., 1, 1/2 on the last stride + 1 rows."""
+        taps = torch.zeros(self.seq_len, dtype=torch.float64)
+        taps[-self.stride - 1:] = 1.0
+        taps[-self.stride - 1] = taps[-1] = 0.5
+        return taps
+
+    def _set_gyro_pick(self, mean, scale) -> None:
+        # raw gyro = scaled * scale + mean. Python floats: also works on the meta device.
+        w = torch.zeros(4, self.in_channels, 1)
+        b = torch.zeros(4)
+        for axis, ch in enumerate(range(GYRO_CHANNELS.start, GYRO_CHANNELS.stop)):
+            w[axis, ch, 0] = float(scale[axis])
+            b[axis] = float(mean[axis])
+        self.gyro_pick_weight.copy_(w)
+        self.gyro_pick_bias.copy_(b)
+
+    def _gyro_increment(self, xt: torch.Tensor) -> torch.Tensor:
+        """(B, C, T) scaled window -> (B, 4) [0.5 dt integral of the gyro over the stride, 0]."""
+        gyro = nn.functional.conv1d(xt, self.gyro_pick_weight, self.gyro_pick_bias)   # rad/s
+        return torch.flatten(nn.functional.conv1d(gyro, self.gyro_taps, groups=4), 1)
 
     def _previous(self, xt: torch.Tensor, part: str) -> torch.Tensor:
         # The previous pose is repeated on every row; averaging over T reads it back.
@@ -137,7 +264,18 @@ class Seed000VIO(nn.Module):
         if self.residual_pose == "world":
             return h + torch.cat([self._previous(xt, "pos"), self._previous(xt, "quat")], dim=1)
         p = self._previous(xt, "pos") + self.pos_out(h)
-        q = self.quat_product(self._previous(xt, "quat"), self.rot_out(h) + self.identity_quat)
+        q_prev = self._previous(xt, "quat")
+        if self.rot_correction == "imu":
+            correction = self.rot_out(self.rot_branch(nn.functional.conv1d(xt, self.imu_pick_weight)))
+        else:
+            correction = self.rot_out(h)
+        if self.gyro_prior:
+            increment = self._gyro_increment(xt) + correction
+            if self.tilt_gain:
+                increment = increment + self._tilt_increment(xt, q_prev)
+            q = q_prev + self.quat_product(q_prev, increment)
+        else:
+            q = self.quat_product(q_prev, correction + self.identity_quat)
         return torch.cat([p, q], dim=1)
 
     def postprocess(self, raw: torch.Tensor) -> torch.Tensor:
@@ -151,5 +289,10 @@ class Seed000VIO(nn.Module):
 # parameters, ~22 KB int8) so it trains in minutes on two CPU cores. It predicts the pose
 # as a correction of the previous pose (residual_pose): regressing absolute positions of a
 # 30 m trajectory to centimetres through a ReLU MLP is what the paper's form asks of it.
+# Its rotation increment starts from the physics (module docstring): the gyro integral over
+# the data contract's window spacing, stride 10 samples at 200 Hz
+# (edgevio.data.windows.seed000_dataset), plus a complementary-filter tilt term, and a
+# learned correction from the IMU and event channels only.
 MCU_KWARGS = dict(embedding_dim=32, ff_dim=64, mlp_dims=(64, 64, 32), dropout=0.1, mlp_dropout=0.1,
-                  residual_pose="body")
+                  residual_pose="body", gyro_prior=True, stride=10, rate_hz=200.0, tilt_gain=0.003,
+                  rot_correction="imu")
