@@ -346,3 +346,45 @@ def test_fused_requant_large_arrays_equal_vectorized_integer_path(rows, y_zp, ac
     got = K._requant_acc(acc.astype(np.float32), bias, m, s, p, "single", bound, (3,))
     want = np.clip(mbqm(acc + bias, m.astype(np.int64), s.astype(np.int64), "single") + y_zp, *act)
     assert np.array_equal(got.astype(np.int64), want)
+
+
+@pytest.mark.parametrize("y_zp", [-128, 0, 127])
+def test_fused_requant_at_its_exactness_limit(y_zp):
+    # per-channel bounds chosen so bound*M + 2^(t-1) + |y_zp + 128|*2^t is just below 2^53
+    # (fused) or just at it (not fused): both must equal the integer path on the extremes
+    off = y_zp + 128
+    m = np.array([(1 << 31) - 1, 1 << 30, 1518500250], dtype=np.int32)
+    s = np.array([-9, -12, -2], dtype=np.int32)
+    t = 31 - s.astype(np.int64)
+    limit = [((1 << 53) - 1 - (1 << int(tc - 1)) - off * (1 << int(tc))) // int(mc) for mc, tc in zip(m, t)]
+    p = {"y_zp": y_zp, "act_min": -128, "act_max": 127}
+    for bound, mode in [(np.array(limit), "fused"), (np.array(limit) + 1, None)]:
+        rq = K._Requant(np.zeros(3, dtype=np.int64), m, s, p, "single", bound, (3,))
+        assert mode is None or rq.mode == mode
+        if mode is None:
+            assert rq.mode != "fused"
+        acc = np.array([[b, -b, b - 1, 1 - b, 0, 1, -1] for b in bound]).T  # (7, 3)
+        acc = np.concatenate([acc, np.random.default_rng(1).integers(-bound, bound, size=(500, 3))])
+        want = np.clip(mbqm(acc, m.astype(np.int64), s.astype(np.int64), "single") + y_zp, -128, 127)
+        for dtype in (np.float64, np.float32):
+            if dtype == np.float32 and bound.max() >= (1 << 24):
+                continue
+            assert np.array_equal(rq(acc.astype(dtype)).astype(np.int64), want)
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("reals,mode", [([1e-3, 5e-4, 2e-3], "fused"), ([2e-6, 1e-5, 3e-7], "floor")])
+def test_conv_accumulators_beyond_2_21_match_naive(rounding, reals, mode):
+    # (128 + |zp|) * sum|w| above 2^21 but the fused float64 path still exact per channel
+    rng = np.random.default_rng(21)
+    w = rng.choice(np.array([-127, 127], dtype=np.int8), size=(3, 32, 1, 5))
+    x = rng.integers(-128, 128, size=(2, 32, 1, 11), dtype=np.int8)
+    x[0] = np.where(w[0, :, :, :1] > 0, 127, -128)  # channel 0's products all large, positive
+    b = np.array([100000, -5, 7], dtype=np.int32)
+    m, s = quantize_multipliers(reals)
+    p = {"strides": [1, 2], "pads": [0, 2, 0, 2], "dilations": [1, 1], "groups": 1, "x_zp": -20, "y_zp": 3,
+         "act_min": -128, "act_max": 127}
+    assert int(K._acc_bounds(w, b, -20).max()) >= (1 << 21)
+    if rounding == "single":
+        assert K._gemm(w, b, m, s, p, rounding, 1, (3, 1, 1)).requant.mode == mode
+    assert np.array_equal(K.conv(x, w, b, m, s, p, rounding), naive_conv(x, w, b, m, s, p, rounding))

@@ -119,10 +119,11 @@ class _Requant:
     """Per-channel requantization of integer accumulators (bias not yet added) to int8.
 
     Channel vectors are reshaped to `shape`; the constants are computed once, at creation.
-    acc is float32 or float64, integer valued. Single rounding with |acc + bias| < 2^21 and a
-    net right shift t <= 52 takes a fused float64 path, exact for the same reasons as
-    arith.requant_float: floor(acc*f + (bias*f + 1/2)) with f = M * 2^-t, every term an
-    exactly representable dyadic rational. Otherwise the general exact path (_rq).
+    acc is float32 or float64, integer valued; `bound` (one value, or one per channel)
+    bounds |acc|, |bias| and |acc + bias|. Single rounding takes a fused float64 path,
+    exact for the same reasons as arith.requant_float: floor(acc*f + (bias*f + 1/2)) with
+    f = M * 2^-t, every term an exactly representable dyadic rational. Otherwise the
+    general exact path (_rq).
     """
 
     def __init__(self, bias, multiplier, shift, p, rounding, bound, shape):
@@ -130,22 +131,28 @@ class _Requant:
         t = 31 - shift.astype(np.int64)
         t_max = int(t.max(initial=0))
         self.mode = "int"
-        if rounding == "single" and bound < (1 << 21) and t_max <= 52:
-            self.f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
-            m_max = int(multiplier.max(initial=0))
-            off = self.y_zp + 128
-            # Cheaper still: fold y_zp + 128 into the constant, clip, and let the float ->
-            # uint8 cast (truncation, = floor on values >= 0) do the floor. Every value is a
-            # multiple of 2^-t; the sum stays exact while its magnitude in those units, at
-            # most bound*M + 2^(t-1) + |off|*2^t, is below 2^53. floor(clip(v, lo, hi))
-            # equals clip(floor(v), lo, hi) for integer lo, hi; uint8 k ^ 0x80 is int8 k - 128.
-            if bound * m_max + (1 << max(t_max - 1, 0)) + abs(off) * (1 << t_max) < (1 << 53):
-                self.mode = "fused"
-                self.c = bias.astype(np.float64).reshape(shape) * self.f + (0.5 + off)
-            else:
-                self.mode = "floor"
-                self.c = bias.astype(np.float64).reshape(shape) * self.f + 0.5
+        if rounding != "single" or t_max > 52:
+            self.bias = bias.astype(np.float64).reshape(shape)
+            self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
+            return
+        self.f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
+        off = self.y_zp + 128
+        # Every value is a multiple of 2^-t (t >= 1), so it is exact while its magnitude in
+        # those units is below 2^53: at most bound*M + 2^(t-1) + |off|*2^t per channel
+        # (Python integers, no overflow). Folding y_zp + 128 into the constant, then clip and
+        # the float -> uint8 cast (truncation, = floor on values >= 0) do the floor:
+        # floor(clip(v, lo, hi)) equals clip(floor(v), lo, hi) for integer lo, hi, and
+        # uint8 k ^ 0x80 is int8 k - 128.
+        bounds = np.broadcast_to(np.asarray(bound, dtype=np.int64), multiplier.shape).ravel().tolist()
+        mts = list(zip(bounds, multiplier.astype(np.int64).ravel().tolist(), t.ravel().tolist()))
+        if all(b * m + (1 << (tc - 1)) + abs(off) * (1 << tc) < (1 << 53) for b, m, tc in mts):
+            self.mode = "fused"
+            self.c = bias.astype(np.float64).reshape(shape) * self.f + (0.5 + off)
+        elif all(b * m + (1 << (tc - 1)) < (1 << 53) for b, m, tc in mts):  # the same, no fold
+            self.mode = "floor"
+            self.c = bias.astype(np.float64).reshape(shape) * self.f + 0.5
         else:
+            self.mode = "int"
             self.bias = bias.astype(np.float64).reshape(shape)
             self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
 
@@ -184,10 +191,12 @@ def _requant_acc(acc, bias, multiplier, shift, p, rounding, bound, shape):
     return _Requant(bias, multiplier, shift, p, rounding, bound, shape)(acc)
 
 
-def _acc_bound(weight, bias, x_zp) -> int:
-    """Largest |accumulator| any int8 input can produce, also covering the zp-folded GEMM."""
+def _acc_bounds(weight, bias, x_zp) -> np.ndarray:
+    """Per output channel, a bound on |acc| of any int8 input: on the zp-folded GEMM's raw
+    sum x w (|x| <= 128), on the folded bias (|bias| + |zp| sum|w|), and on the true
+    accumulator bias + sum (x - zp) w (|x - zp| <= 128 + |zp|): (128 + |zp|) sum|w| + |bias|."""
     wsum = np.abs(weight.astype(np.int64)).reshape(weight.shape[0], -1).sum(axis=1)
-    return int((wsum * (255 + abs(int(x_zp))) + np.abs(bias.astype(np.int64))).max(initial=0))
+    return wsum * (128 + abs(int(x_zp))) + np.abs(bias.astype(np.int64))
 
 
 def _gemm_dtype(weight) -> type:
@@ -216,7 +225,7 @@ class _Gemm:
             self.wmat = weight.reshape(groups, co // groups, -1).astype(self.dtype)
         # sum (x - zp) w = sum x w - zp sum w; conv padding holds zp and so contributes 0
         folded = bias.astype(np.int64) - zp * weight.astype(np.int64).reshape(co, -1).sum(axis=1)
-        self.requant = _Requant(folded, multiplier, shift, p, rounding, _acc_bound(weight, bias, zp), shape)
+        self.requant = _Requant(folded, multiplier, shift, p, rounding, _acc_bounds(weight, bias, zp), shape)
 
 
 _GEMMS: dict = {}
