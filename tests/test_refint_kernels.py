@@ -388,3 +388,26 @@ def test_conv_accumulators_beyond_2_21_match_naive(rounding, reals, mode):
     if rounding == "single":
         assert K._gemm(w, b, m, s, p, rounding, 1, (3, 1, 1)).requant.mode == mode
     assert np.array_equal(K.conv(x, w, b, m, s, p, rounding), naive_conv(x, w, b, m, s, p, rounding))
+
+
+@pytest.mark.parametrize("orientation", ["normal", "transposed"])
+def test_conv_product_orientations_match_naive(orientation):
+    cfg = CONV_CASES[1]  # grouped, strided, 1-D
+    rng = np.random.default_rng(31)
+    x = rng.integers(-128, 128, size=(2, cfg["c"]) + cfg["hw"], dtype=np.int8)
+    w = rng.integers(-127, 128, size=(cfg["co"], cfg["c"] // cfg["g"]) + cfg["k"], dtype=np.int8)
+    b = rng.integers(-5000, 5000, size=cfg["co"]).astype(np.int32)
+    m, s = quantize_multipliers(rng.uniform(1e-4, 3e-2, size=cfg["co"]))
+    p = {"strides": cfg["strides"], "pads": cfg["pads"], "dilations": cfg["dil"], "groups": cfg["g"],
+         "x_zp": 4, "y_zp": -3, "act_min": -128, "act_max": 127}
+    plan = K._gemm(w, b, m, s, p, "single", cfg["g"], (cfg["co"], 1, 1))
+
+    class Always(dict):
+        def get(self, key, default=None):
+            return orientation
+
+    plan.orientation = Always()
+    try:
+        assert np.array_equal(K.conv(x, w, b, m, s, p, "single"), naive_conv(x, w, b, m, s, p, "single"))
+    finally:
+        plan.orientation = {}

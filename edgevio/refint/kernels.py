@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 
@@ -219,6 +220,7 @@ class _Gemm:
         co = weight.shape[0]
         zp = p["x_zp"]
         self.dtype = _gemm_dtype(weight)
+        self.orientation: dict = {}  # product shape -> "normal" / "transposed", see _product
         if groups is None:  # fc: x (rows, K) @ weight.T
             self.wmat = weight.astype(self.dtype).T
         else:  # conv: (G, Co/G, C/G * taps)
@@ -288,6 +290,37 @@ def _uncol(y: np.ndarray, out_hw, pitch: int, copy: bool = False) -> np.ndarray:
     return full.reshape(n, co, ho, pitch)[:, :, :, :wo]
 
 
+def _product(plan: _Gemm, cols: np.ndarray) -> np.ndarray:
+    """plan.wmat (G, O, K) @ cols (G, K, M) into scratch, in the faster of two orientations.
+
+    OpenBLAS is up to 2x faster on some of these shapes computing the transposed product
+    cols^T @ wmat^T (then transposed back), slower on others: the first call for a given
+    shape times both and remembers the winner. Both are exact (see _gemm_dtype), so the
+    choice never changes a value.
+    """
+    acc = _scratch("acc", plan.wmat.shape[:2] + cols.shape[2:], plan.dtype)
+
+    def normal():
+        np.matmul(plan.wmat, cols, out=acc)
+
+    def transposed():
+        acc_t = _scratch("acc_t", (cols.shape[0], cols.shape[2], plan.wmat.shape[1]), plan.dtype)
+        np.matmul(cols.transpose(0, 2, 1), plan.wmat.transpose(0, 2, 1), out=acc_t)
+        acc[...] = acc_t.transpose(0, 2, 1)
+
+    key = cols.shape
+    choice = plan.orientation.get(key)
+    if choice is None:
+        times = {}
+        for f in (normal, transposed, normal, transposed):
+            start = time.perf_counter()
+            f()
+            times[f] = min(times.get(f, np.inf), time.perf_counter() - start)
+        choice = plan.orientation[key] = min(times, key=times.get).__name__
+    (normal if choice == "normal" else transposed)()
+    return acc
+
+
 def conv(x, weight, bias, multiplier, shift, p, rounding):
     """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis.
 
@@ -303,8 +336,7 @@ def conv(x, weight, bias, multiplier, shift, p, rounding):
         return _depthwise_stride1(xp, plan, weight.shape[2:], p["dilations"])
     cols, out_hw, pitch = _im2col(xp, weight.shape[2:], p["strides"], p["dilations"], plan.dtype)
     length = cols.shape[-1]
-    acc = _scratch("acc", (g, co // g, n * length), plan.dtype)
-    np.matmul(plan.wmat, cols.reshape(g, -1, n * length), out=acc)
+    acc = _product(plan, cols.reshape(g, -1, n * length))
     y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), np.int8))
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
 
