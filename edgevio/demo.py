@@ -160,6 +160,9 @@ def main(argv: list[str]) -> int:
     for who in ("float", "int8", "dead_reckoning"):
         r = results[who]
         print(f"  {who:15s} ATE {r['ate_rmse_m']:.3f} m   ARE {r['are_rmse_deg']:.2f} deg")
+    if results["int8"]["are_rmse_deg"] > 5 * results["float"]["are_rmse_deg"] + 1.0:
+        print("  (the int8 rollout stalls: one LSB of the int8 absolute pose is larger than one 50 ms step;"
+              " README, 'Known problem')")
     vh = json.loads((build / "verify_host.json").read_text())
     print(f"firmware vs reference: {json.dumps({k: vh[k] for k in vh if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (host)")
     if (build / "verify_qemu.json").exists():
