@@ -44,27 +44,6 @@ def edgevio(*args) -> list[str]:
     return [sys.executable, "-m", "edgevio.cli", *map(str, args)]
 
 
-def rollout_with(predict_raw, windows, sequence_ids, mean, scale) -> np.ndarray:
-    """Auto-regressive rollout as on the device: each window's pose channels get the
-    previous prediction (unit quaternion), windows are standardized, `predict_raw` maps
-    (B, T, 17) float32 to raw (B, 7)."""
-    from edgevio.zoo.postprocess import normalize_pose_np
-
-    preds = np.empty((len(windows), 7))
-    seqs = [np.flatnonzero(sequence_ids == s) for s in np.unique(sequence_ids)]
-    prev = {i: windows[ix[0], -1, -7:].astype(np.float64) for i, ix in enumerate(seqs)}
-    for k in range(max(len(ix) for ix in seqs)):
-        active = [i for i, ix in enumerate(seqs) if k < len(ix)]
-        rows = np.array([seqs[i][k] for i in active])
-        x = windows[rows].astype(np.float64)
-        x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
-        out = normalize_pose_np(predict_raw(((x - mean) / scale).astype(np.float32)))
-        preds[rows] = out
-        for j, i in enumerate(active):
-            prev[i] = out[j]
-    return preds
-
-
 def main(argv: list[str]) -> int:
     quick = "--quick" in argv
     args = [a for a in argv if not a.startswith("--")]
@@ -112,7 +91,7 @@ def main(argv: list[str]) -> int:
     from edgevio.infer import run_onnxruntime
     from edgevio.lower.from_qdq import lower_qdq
     from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
-    from edgevio.train.evaluate import dead_reckoning
+    from edgevio.train.evaluate import dead_reckoning, rollout_with
 
     prog = lower_qdq(build / "model.q.onnx")
     out_name = next(iter(prog.float_outputs))

@@ -15,30 +15,43 @@ from typing import Any
 import numpy as np
 
 
-def rollout(model, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """(N, T, 17) windows in time order per sequence -> (N, 7) fed-back predictions."""
-    import torch
+def rollout_with(predict_raw, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray,
+                 scale: np.ndarray) -> np.ndarray:
+    """(N, T, 17) windows in time order per sequence -> (N, 7) fed-back predictions.
 
-    from edgevio.zoo.postprocess import normalize_pose
+    `predict_raw` maps standardized float32 windows (B, T, 17) to raw poses (B, 7): the
+    torch model here, the int8 reference interpreter or the firmware elsewhere.
+    """
+    from edgevio.zoo.postprocess import normalize_pose_np
 
-    model.eval()
     preds = np.empty((len(windows), 7), np.float64)
     seqs = [np.flatnonzero(sequence_ids == s) for s in np.unique(sequence_ids)]
     steps = max(len(ix) for ix in seqs)
     prev = {i: windows[ix[0], -1, -7:].astype(np.float64) for i, ix in enumerate(seqs)}
-    m = torch.tensor(mean, dtype=torch.float32)
-    sc = torch.tensor(scale, dtype=torch.float32)
-    with torch.no_grad():
-        for k in range(steps):
-            active = [i for i, ix in enumerate(seqs) if k < len(ix)]
-            rows = np.array([seqs[i][k] for i in active])
-            x = windows[rows].copy()
-            x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
-            out = normalize_pose(model.forward_raw((torch.from_numpy(x) - m) / sc)).numpy().astype(np.float64)
-            preds[rows] = out
-            for j, i in enumerate(active):
-                prev[i] = out[j]
+    m, sc = np.asarray(mean, np.float32), np.asarray(scale, np.float32)
+    for k in range(steps):
+        active = [i for i, ix in enumerate(seqs) if k < len(ix)]
+        rows = np.array([seqs[i][k] for i in active])
+        x = windows[rows].astype(np.float32)
+        x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
+        out = normalize_pose_np(np.asarray(predict_raw((x - m) / sc), dtype=np.float64))
+        preds[rows] = out
+        for j, i in enumerate(active):
+            prev[i] = out[j]
     return preds
+
+
+def rollout(model, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
+    """The torch model rolled out auto-regressively, as on the device."""
+    import torch
+
+    model.eval()
+
+    def predict(x):
+        with torch.no_grad():
+            return model.forward_raw(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+
+    return rollout_with(predict, windows, sequence_ids, mean, scale)
 
 
 def _imu_stream(windows: np.ndarray, stride: int) -> np.ndarray:
