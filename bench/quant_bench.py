@@ -5,7 +5,7 @@ measured in the same run on the same work:
   set and method);
 - peak RSS of `edgevio quantize` with 10k vs 1k calibration samples (fresh processes);
 - output SQNR of the int8 model vs float on held-out data, edgevio vs quantize_static;
-- reference interpreter throughput vs onnxruntime on the QDQ model, batch 256.
+- reference interpreter throughput vs onnxruntime on the QDQ model, batch 256 (best of 7 each).
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import numpy as np
 
 from edgevio import fileio, testmodels
 
-MODELS = ("seed000_csa_mcu", "conv1d", "depthwise_pools")
+MODELS = ("seed000_csa_mcu", "conv1d", "depthwise_pools", "mlp")
 
 
 def _export(name: str, path: Path) -> tuple[str, tuple[int, ...]]:
@@ -120,7 +120,7 @@ def run(quick: bool = False) -> list[dict]:
                 row[f"sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.q.onnx", held), 2)
                 row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.ort.q.onnx", held), 2)
             t0 = time.perf_counter()
-            quantize(fpath, cpath, tmp / f"{name}.q.onnx")  # the default: mse + SQNR report
+            quantize(fpath, cpath, tmp / f"{name}.q.onnx", method="mse")  # mse, with the SQNR report
             row["quantize_s_default"] = round(time.perf_counter() - t0, 3)
             row["sqnr_db_default"] = round(_sqnr(fpath, tmp / f"{name}.q.onnx", held), 2)
             # interpreter vs onnxruntime on the same QDQ model, batch 256, best of 5
@@ -129,11 +129,15 @@ def run(quick: bool = False) -> list[dict]:
             xq = quantize_inputs(prog, batch)
             run_program(prog, xq)
             sess, feed = _ort_batch_session(tmp / f"{name}.q.onnx", batch)
+            # Each engine in its own block: onnxruntime's worker threads keep spinning for a
+            # while after a run and would steal the second core from an interleaved rival.
             t_ref, t_ort = [], []
-            for _ in range(5):
+            for _ in range(7):
                 t0 = time.perf_counter()
                 run_program(prog, xq)
                 t_ref.append(time.perf_counter() - t0)
+            sess.run(None, feed)
+            for _ in range(7):
                 t0 = time.perf_counter()
                 sess.run(None, feed)
                 t_ort.append(time.perf_counter() - t0)
@@ -174,7 +178,7 @@ def format_rows(rows: list[dict]) -> str:
         for m in ("minmax", "percentile"):
             out.append(f"| {r['model']} | {m} | {r[f'quantize_s_{m}']} / {r[f'ort_quantize_s_{m}']} | "
                        f"{r[f'sqnr_db_{m}']} / {r[f'ort_sqnr_db_{m}']} |")
-        out.append(f"| {r['model']} | default (mse, with SQNR report) | {r['quantize_s_default']} / - | {r['sqnr_db_default']} / - |")
+        out.append(f"| {r['model']} | mse (with SQNR report) | {r['quantize_s_default']} / - | {r['sqnr_db_default']} / - |")
     out += ["", "| model | reference interpreter ms, batch 256 | onnxruntime ms (QDQ) | ratio (ORT time / ref time) |", "|---|---|---|---|"]
     for r in rows:
         if "refint_ms_b256" in r:

@@ -20,7 +20,7 @@ from edgevio.onnxutil import attr, graph_inputs, load_model, node_label
 from edgevio.quant import calibrate, qdq
 from edgevio.quant.prepare import prepare
 
-DEFAULT_METHOD = "mse"
+DEFAULT_METHOD = "minmax"
 DEFAULT_PERCENTILE = 99.99
 
 
