@@ -22,19 +22,24 @@ import numpy as np
 from edgevio.errors import UserError
 
 
-def _check_writable_dir(path: Path) -> None:
+def check_writable(path: str | os.PathLike, is_dir: bool = False) -> None:
+    """Fail early, with one sentence, where an output could not be written."""
+    path = Path(path)
     parent = path.parent if str(path.parent) else Path(".")
-    if not parent.exists():
-        raise UserError(f"cannot write {path}: directory {parent} does not exist.")
+    what = "directory " if is_dir else ""
+    if not parent.is_dir():
+        raise UserError(f"cannot write {what}{path}: directory {parent} does not exist.")
     if not os.access(parent, os.W_OK):
-        raise UserError(f"cannot write {path}: directory {parent} is not writable.")
+        raise UserError(f"cannot write {what}{path}: directory {parent} is not writable.")
+    if is_dir and path.exists() and not path.is_dir():
+        raise UserError(f"cannot write directory {path}: a file of that name exists.")
 
 
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "wb") -> Iterator[io.IOBase]:
     """Open a temp file beside `path`; rename it over `path` only if the block succeeds."""
     path = Path(path)
-    _check_writable_dir(path)
+    check_writable(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or ".")
     try:
         with os.fdopen(fd, mode) as fh:
@@ -165,9 +170,7 @@ def open_npz_lazy(path: str | os.PathLike, what: str = "arrays") -> dict[str, An
 def atomic_dir(path: str | os.PathLike) -> Iterator[Path]:
     """Build a directory in a temp sibling, then swap it into place (old one removed only then)."""
     path = Path(path)
-    _check_writable_dir(path)
-    if path.exists() and not path.is_dir():
-        raise UserError(f"cannot write directory {path}: a file of that name exists.")
+    check_writable(path, is_dir=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent or "."))
     try:
         yield tmp

@@ -2,12 +2,12 @@
 
 from __future__ import annotations
 
-import os
 import time
 from pathlib import Path
 
 import click
 
+from edgevio import fileio
 from edgevio.codegen import generate, targets
 from edgevio.commands._common import emit_json, json_option
 from edgevio.errors import UserError
@@ -41,23 +41,13 @@ def load_program(model: str | Path, rounding: str) -> Program:
     return lower_qdq(proto, rounding=rounding)
 
 
-def check_output_dir(out: Path) -> None:
-    parent = out.parent if str(out.parent) else Path(".")
-    if not parent.is_dir():
-        raise UserError(f"cannot write build directory {out}: directory {parent} does not exist.")
-    if not os.access(parent, os.W_OK):
-        raise UserError(f"cannot write build directory {out}: directory {parent} is not writable.")
-    if out.exists() and not out.is_dir():
-        raise UserError(f"cannot write build directory {out}: a file of that name exists.")
-
-
 def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: int = generate.DEFAULT_VECTORS,
                   seed: int = generate.DEFAULT_SEED, inputs: str | Path | None = None,
                   rounding: str | None = None) -> dict:
     """Library form of the command; returns the build report."""
     out = Path(out)
     profile = targets.load(target)
-    check_output_dir(out)
+    fileio.check_writable(out, is_dir=True)
     t0 = time.perf_counter()
     program = load_program(model, rounding or profile.rounding)
     if rounding and program.rounding != rounding:
