@@ -54,14 +54,9 @@ class _Reader:
 
 def _ort_quantize(fpath, data, name, out, method):
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-    from onnxruntime.quantization.calibrate import CalibrationDataReader  # noqa: F401
 
     meth = {"minmax": CalibrationMethod.MinMax, "percentile": CalibrationMethod.Percentile}[method]
-
-    class R(_Reader, CalibrationDataReader):
-        pass
-
-    quantize_static(str(fpath), str(out), R(data, name), quant_format=QuantFormat.QDQ, per_channel=True,
+    quantize_static(str(fpath), str(out), _Reader(data, name), quant_format=QuantFormat.QDQ, per_channel=True,
                     activation_type=QuantType.QInt8, weight_type=QuantType.QInt8, calibrate_method=meth,
                     extra_options={"CalibPercentile": 99.99})
 
@@ -91,7 +86,6 @@ def _peak_rss_kib(fpath, calib, out) -> int:
 
 
 def run(quick: bool = False) -> list[dict]:
-    from edgevio.infer import run_onnxruntime  # noqa: F401
     from edgevio.lower.from_qdq import lower_qdq
     from edgevio.quant.quantize import quantize
     from edgevio.refint.interpreter import quantize_inputs, run_program

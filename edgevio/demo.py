@@ -63,13 +63,13 @@ def main(argv: list[str]) -> int:
     from edgevio.data.windows import seed000_dataset, windows_to_trajectory
     from edgevio.data.loaders import write_tum_trajectory
 
-    ckpt_scaler = json.loads((build / "export.json").read_text())
+    export_report = json.loads((build / "export.json").read_text())
     import onnx
 
     meta = {p.key: p.value for p in onnx.load(str(build / "model.onnx")).metadata_props}
     scaler = json.loads(meta["edgevio.input_scaler"])
     mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
-    input_name = ckpt_scaler["inputs"][0]["name"]
+    input_name = export_report["inputs"][0]["name"]
     train = seed000_dataset(num_sequences=n_train, seed=0)
     pick = np.random.default_rng(0).permutation(len(train["inputs"]))[:512]
     fileio.write_npz(build / "calib.npz", {input_name: ((train["inputs"][pick] - mean) / scale).astype(np.float32)})

@@ -85,7 +85,7 @@ def write_npz(path: str | os.PathLike, arrays: dict[str, np.ndarray]) -> None:
     buf = io.BytesIO()
     with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_STORED) as zf:
         for name in sorted(arrays):
-            arr = np.ascontiguousarray(arrays[name])
+            arr = np.asarray(arrays[name])  # not ascontiguousarray: it turns 0-d arrays into 1-d
             member = io.BytesIO()
             np.lib.format.write_array(member, arr, allow_pickle=False)
             info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
@@ -109,8 +109,8 @@ class LazyNpyMember:
     """One uncompressed .npz member read slice by slice from disk: memory stays bounded by
     the slice, whatever the file's size (calibration sets can be large)."""
 
-    def __init__(self, path: Path, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
-        self.path, self.offset, self.dtype, self.shape = path, offset, dtype, shape
+    def __init__(self, path: Path, name: str, offset: int, dtype: np.dtype, shape: tuple[int, ...]):
+        self.path, self.name, self.offset, self.dtype, self.shape = path, name, offset, dtype, shape
         self.ndim = len(shape)
         self.row_bytes = int(np.prod(shape[1:], dtype=np.int64)) * dtype.itemsize if shape else dtype.itemsize
 
@@ -128,7 +128,7 @@ class LazyNpyMember:
         return data.reshape((count,) + tuple(self.shape[1:]))
 
     def read(self) -> np.ndarray:
-        return self[0:len(self)] if self.shape else np.asarray(read_npz(self.path)[""])
+        return self[0:len(self)] if self.shape else read_npz(self.path)[self.name]
 
     def __array__(self, dtype=None, copy=None):
         arr = self.read()
@@ -158,7 +158,7 @@ def open_npz_lazy(path: str | os.PathLike, what: str = "arrays") -> dict[str, An
                 shape, fortran, dtype = read_header(raw)
                 if fortran or dtype.hasobject:
                     return read_npz(path, what)
-                out[name] = LazyNpyMember(path, raw.tell(), dtype, tuple(shape))
+                out[name] = LazyNpyMember(path, name, raw.tell(), dtype, tuple(shape))
     except UserError:
         raise
     except Exception as exc:

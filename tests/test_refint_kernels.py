@@ -62,7 +62,6 @@ def test_conv_matches_naive_loops(case, rounding):
 @pytest.mark.parametrize("rounding", ["single", "double"])
 def test_conv_large_accumulators_take_the_integer_path(rounding):
     # |acc| beyond 2^21: the float fast path must step aside and the result stay exact
-    rng = np.random.default_rng(7)
     x = np.full((1, 64, 1, 3), 127, dtype=np.int8)
     w = np.full((2, 64, 1, 3), 127, dtype=np.int8)
     b = np.array([2_000_000, -3], dtype=np.int32)
@@ -70,7 +69,6 @@ def test_conv_large_accumulators_take_the_integer_path(rounding):
     p = {"strides": [1, 1], "pads": [0, 1, 0, 1], "dilations": [1, 1], "groups": 1, "x_zp": -128, "y_zp": 0,
          "act_min": -128, "act_max": 127}
     assert np.array_equal(K.conv(x, w, b, m, s, p, rounding), naive_conv(x, w, b, m, s, p, rounding))
-    del rng
 
 
 @pytest.mark.parametrize("rounding", ["single", "double"])

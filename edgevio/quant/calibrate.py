@@ -100,10 +100,11 @@ class BatchRunner:
                 pass  # the graph hard-codes batch 1 (a Reshape to (1, ...)): run sample by sample
 
     def run(self, data: dict[str, np.ndarray]) -> Iterator[dict[str, np.ndarray]]:
+        """Per batch: the inputs fed and the requested outputs, by name."""
         n = len(next(iter(data.values())))
         for start in range(0, n, self.batch):
             feed = {k: np.ascontiguousarray(data[k][start:start + self.batch], dtype=np.float32) for k in self.input_names}
-            yield dict(zip(self.outputs, self.sess.run(self.outputs, feed)))
+            yield {**feed, **dict(zip(self.outputs, self.sess.run(self.outputs, feed)))}
 
 
 def check_calibration(model: onnx.ModelProto, calib: dict[str, np.ndarray], path: str) -> int:
@@ -130,32 +131,20 @@ def check_calibration(model: onnx.ModelProto, calib: dict[str, np.ndarray], path
 def collect(model: onnx.ModelProto, tensors: list[str], calib: dict[str, np.ndarray], method: str,
             batch: int = 64) -> dict[str, TensorStats]:
     """Per-tensor statistics for `tensors` (graph inputs included) over the calibration set."""
-    float_inputs = [vi.name for vi in graph_inputs(model)]
-    inner = [t for t in tensors if t not in float_inputs]
-    runner = BatchRunner(model, inner, batch)
+    float_inputs = {vi.name for vi in graph_inputs(model)}
+    runner = BatchRunner(model, [t for t in tensors if t not in float_inputs], batch)
     stats = {t: TensorStats() for t in tensors}
 
-    def batches():
-        for out in runner.run(calib):
-            yield out
-
-    n = len(next(iter(calib.values())))
-    for start in range(0, n, max(runner.batch, 256)):
-        for t in float_inputs:
-            if t in stats:
-                stats[t].update_minmax(np.asarray(calib[t][start:start + max(runner.batch, 256)], dtype=np.float32))
-    for out in batches():
-        for t in inner:
+    # one pass over the data for min/max, a second for histograms; inputs and inner
+    # tensors alike come from the same batches, read once per pass
+    for out in runner.run(calib):
+        for t in tensors:
             stats[t].update_minmax(out[t])
     if method != "minmax":
         for s in stats.values():
             s.start_histogram()
-        for start in range(0, n, 256):
-            for t in float_inputs:
-                if t in stats:
-                    stats[t].update_histogram(np.asarray(calib[t][start:start + 256], dtype=np.float32))
-        for out in batches():
-            for t in inner:
+        for out in runner.run(calib):
+            for t in tensors:
                 stats[t].update_histogram(out[t])
     return stats
 
