@@ -42,6 +42,7 @@ def run_onnxruntime(model_path, inputs: dict[str, np.ndarray], batch: int = 256)
 
 def infer(model_path: str | Path, inputs_path: str | Path, out_path: str | Path, engine: str = "ref",
           rounding: str | None = None) -> dict[str, Any]:
+    fileio.check_writable(out_path)
     inputs = fileio.read_npz(inputs_path, "inputs")
     from edgevio.onnxutil import load_model
     from edgevio.quant.calibrate import check_calibration

@@ -121,6 +121,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         raise UserError(f"calibration method {method!r} is not one of {', '.join(calibrate.METHODS)}.")
     if not 50.0 < percentile <= 100.0:
         raise UserError(f"percentile {percentile} must be in (50, 100].")
+    fileio.check_writable(out_path)  # before the work, not after it
     source = Path(model_path).name
     model = load_model(model_path, "model")
     if any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in model.graph.node):
