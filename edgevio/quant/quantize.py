@@ -34,10 +34,9 @@ def _name_nodes(model: onnx.ModelProto) -> None:
         seen.add(name)
 
 
-def plan(model: onnx.ModelProto, shapes) -> tuple[dict[str, bool], dict[str, str], list[str]]:
+def plan(model: onnx.ModelProto, shapes, const_vals: dict) -> tuple[dict[str, bool], dict[str, str], list[str]]:
     """Which nodes int8 carries, why the others stay float, and the tensors to calibrate."""
-    consts = {i.name for i in model.graph.initializer}
-    const_vals = {i.name: onnx.numpy_helper.to_array(i) for i in model.graph.initializer}
+    consts = set(const_vals)
     carried, reasons, tensors = {}, {}, []
     for node in model.graph.node:
         why = qdq.why_not_quantizable(node, const_vals, shapes)
@@ -130,12 +129,12 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
     prepared, prep_stats = prepare(model, source)
     _name_nodes(prepared)
     n = calibrate.check_calibration(prepared, calib, str(calib_path))
-    shapes = {**{vi.name: tuple(d.dim_value for d in vi.type.tensor_type.shape.dim) for vi in
-                 list(prepared.graph.value_info) + list(prepared.graph.input) + list(prepared.graph.output)}}
-    carried, reasons, tensors = plan(prepared, shapes)
+    shapes = {vi.name: tuple(d.dim_value for d in vi.type.tensor_type.shape.dim)
+              for vi in list(prepared.graph.value_info) + list(prepared.graph.input) + list(prepared.graph.output)}
+    consts = {i.name: onnx.numpy_helper.to_array(i) for i in prepared.graph.initializer}
+    carried, reasons, tensors = plan(prepared, shapes, consts)
     stats = calibrate.collect(prepared, tensors, calib, method, batch)
     qparams, ranges, fused = assign_qparams(prepared, carried, stats, method, percentile)
-    consts = {i.name: onnx.numpy_helper.to_array(i) for i in prepared.graph.initializer}
     qmodel = qdq.build_qdq_model(prepared, carried, qparams, consts, per_tensor)
     try:
         onnx.checker.check_model(qmodel)
@@ -156,6 +155,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
             layer_out[node.name] = {"op": f"{node.op_type}+{act.op_type}", "output": fused[out], "sqnr_db": sq[fused[out]]}
         else:
             layer_out[node.name] = {"op": node.op_type, "output": out, "sqnr_db": sq[out]}
+    op_of = {n.name: n.op_type for n in prepared.graph.node}
     report = {
         "model": source,
         "output": Path(out_path).name,
@@ -166,7 +166,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         "prepare": prep_stats,
         "nodes": len(prepared.graph.node),
         "quantized_nodes": sum(carried.values()),
-        "float_nodes": [{"node": k, "op": _op_of(prepared, k), "reason": v} for k, v in reasons.items()],
+        "float_nodes": [{"node": k, "op": op_of[k], "reason": v} for k, v in reasons.items()],
         "tensors": {t: {"range": [float(ranges[t][0]), float(ranges[t][1])], "scale": qparams[t].scale,
                         "zero_point": qparams[t].zero_point, "sqnr_db": sq.get(t)} for t in tensors},
         "layers": layer_out,
@@ -174,13 +174,6 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         "seconds": round(t_quant, 3),
     }
     return report
-
-
-def _op_of(model, name: str) -> str:
-    for n in model.graph.node:
-        if n.name == name:
-            return n.op_type
-    return "?"
 
 
 def format_report(r: dict[str, Any]) -> str:
