@@ -33,6 +33,7 @@ def run(elf: str | Path, args: Sequence[str] = (), timeout: float = 120.0, cwd: 
         extra: Sequence[str] = ()) -> process.Result:
     if shutil.which(QEMU) is None:
         raise UserError(f"{QEMU} is not installed (apt-get install qemu-system-arm): needed for --sim qemu.")
-    argv = base_argv(elf, args)
+    # absolute, as host.run does: the run's cwd may differ from the caller's
+    argv = base_argv(Path(elf).resolve(), args)
     argv[1:1] = list(extra)
     return process.run(argv, timeout, cwd=cwd)
