@@ -6,6 +6,8 @@ no step moves it, all samples run at once (vectorized); otherwise sample by samp
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
 import os
 import threading
@@ -34,58 +36,98 @@ def _moves_batch(prog: Program, step: Step) -> bool:
 
 
 def is_batch_vectorizable(prog: Program) -> bool:
-    return not any(_moves_batch(prog, s) for s in prog.steps)
+    return _compiled(prog).vectorizable
 
 
 def _runtime_shape(shape: tuple[int, ...], n: int | None) -> tuple[int, ...]:
     return shape if n is None else (n,) + tuple(shape[1:])
 
 
-def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None) -> None:
-    """Run every step; n is the batch size in vectorized mode, None in per-sample mode."""
+def _step_kernel(prog: Program, step: Step):
+    """`run(xs, n) -> y` for one step, its constants prepared once (weights in the product
+    dtype, requantization constants, reordered tables)."""
+    p = step.params
+    c = {role: prog.consts[key] for role, key in step.consts.items()}
     rounding = prog.rounding
-    for step in prog.steps:
-        p = step.params
-        c = {role: prog.consts[key] for role, key in step.consts.items()}
-        xs = [env[name] for name in step.inputs]
-        y_shape = _runtime_shape(prog.tensors[step.outputs[0]].shape, n)
-        op = step.op
-        if op == "conv":
-            x4 = xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n))
-            y = K.conv(x4, c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
-        elif op == "fc":
-            y = K.fc(xs[0], c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
-        elif op in ("add", "sub"):
-            y = K.add_sub(xs[0], xs[1], p, rounding, subtract=(op == "sub"))
-        elif op == "mul":
-            y = K.mul(xs[0], xs[1], p, rounding)
-        elif op == "requantize":
-            y = K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding, p["left_shift"])
-        elif op == "concat":
-            y = K.concat(xs, p, rounding)
-        elif op == "lut":
-            y = K.lut(xs[0], c["table"])
-        elif op == "maxpool":
-            y = K.maxpool(xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n)), p)
-        elif op == "avgpool":
-            x4 = xs[0].reshape(_runtime_shape(tuple(p["x_shape4"]), n))
-            y = K.avgpool(x4, c["multiplier"], c["shift"], p, rounding)
-        elif op == "softmax":
-            y = K.softmax(xs[0], c["exp_table"], p, rounding)
-        elif op == "reshape":
-            y = xs[0]
-        elif op == "transpose":
-            y = np.transpose(xs[0], p["perm"])
-        elif op == "pad":
-            y = K.pad(xs[0], p)
-        elif op == "slice":
-            sp = dict(p)
-            if n is not None:  # batch axis is never sliced in vectorized mode
-                sp = {**p, "starts": [0] + p["starts"][1:], "ends": [n] + p["ends"][1:], "steps": [1] + p["steps"][1:]}
-            y = K.slice_(xs[0], sp)
-        else:
-            raise UserError(f"integer step {step.name!r} has op {op!r}, which the reference interpreter does not know.")
-        env[step.outputs[0]] = np.ascontiguousarray(y.reshape(y_shape), dtype=np.int8)
+    op = step.op
+
+    def shaped(x, n):  # the 4-D view the lowering recorded for conv/pool inputs
+        return x.reshape(_runtime_shape(tuple(p["x_shape4"]), n))
+
+    if op == "conv":
+        plan, w_shape = K.conv_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding), c["weight"].shape
+        return lambda xs, n: K.conv_planned(shaped(xs[0], n), plan, w_shape, p)
+    if op == "fc":
+        plan = K.fc_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
+        return lambda xs, n: K.fc_planned(xs[0], plan)
+    if op in ("add", "sub"):
+        return lambda xs, n: K.add_sub(xs[0], xs[1], p, rounding, subtract=(op == "sub"))
+    if op == "mul":
+        return lambda xs, n: K.mul(xs[0], xs[1], p, rounding)
+    if op == "requantize":
+        return lambda xs, n: K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding, p["left_shift"])
+    if op == "concat":
+        return lambda xs, n: K.concat(xs, p, rounding)
+    if op == "lut":
+        table = K.lut_plan(c["table"])
+        return lambda xs, n: K.lut_planned(xs[0], table)
+    if op == "maxpool":
+        return lambda xs, n: K.maxpool(shaped(xs[0], n), p)
+    if op == "avgpool":
+        return lambda xs, n: K.avgpool(shaped(xs[0], n), c["multiplier"], c["shift"], p, rounding)
+    if op == "softmax":
+        return lambda xs, n: K.softmax(xs[0], c["exp_table"], p, rounding)
+    if op == "reshape":
+        return lambda xs, n: xs[0]
+    if op == "transpose":
+        return lambda xs, n: np.transpose(xs[0], p["perm"])
+    if op == "pad":
+        return lambda xs, n: K.pad(xs[0], p)
+    if op == "slice":
+        # in vectorized mode the batch axis is never sliced (see _moves_batch)
+        batched = {**p, "starts": [0] + p["starts"][1:], "steps": [1] + p["steps"][1:]}
+        return lambda xs, n: K.slice_(xs[0], p if n is None else {**batched, "ends": [n] + p["ends"][1:]})
+    raise UserError(f"integer step {step.name!r} has op {op!r}, which the reference interpreter does not know.")
+
+
+def _structure(prog: Program):
+    """Everything a compiled plan depends on, compared by value (and constants by identity:
+    compiling freezes them, so they cannot change in place)."""
+    return (prog.rounding, [(s.op, s.inputs, s.outputs, s.params, s.consts) for s in prog.steps],
+            {k: (t.shape, t.kind) for k, t in prog.tensors.items()}, {k: id(v) for k, v in prog.consts.items()})
+
+
+class _Compiled:
+    """A program's steps as prepared kernels, plus its batch facts, built once per program."""
+
+    def __init__(self, prog: Program):
+        for arr in prog.consts.values():
+            arr.flags.writeable = False  # prepared copies would go stale if an array changed
+        self.structure = copy.deepcopy(_structure(prog))
+        self.steps = [(_step_kernel(prog, s), s.inputs, s.outputs[0], prog.tensors[s.outputs[0]].shape)
+                      for s in prog.steps]
+        self.vectorizable = not any(_moves_batch(prog, s) for s in prog.steps)
+        self.per_sample = sum(math.prod(t.shape) for t in prog.tensors.values() if t.kind != "const")
+
+
+def _compiled(prog: Program) -> _Compiled:
+    """The program's cached _Compiled, rebuilt if the program changed since."""
+    plan = prog.__dict__.get("_refint_compiled")
+    if plan is not None:
+        try:
+            if plan.structure == _structure(prog):
+                return plan
+        except ValueError:  # a parameter holding an array: compare fails, so rebuild
+            pass
+    plan = prog.__dict__["_refint_compiled"] = _Compiled(prog)
+    return plan
+
+
+def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None, plan: _Compiled | None = None) -> None:
+    """Run every step; n is the batch size in vectorized mode, None in per-sample mode."""
+    for run, inputs, output, shape in (plan or _compiled(prog)).steps:
+        y = run([env[name] for name in inputs], n)
+        env[output] = np.ascontiguousarray(y.reshape(_runtime_shape(shape, n)), dtype=np.int8)
 
 
 def _const_env(prog: Program) -> dict[str, np.ndarray]:
@@ -111,26 +153,40 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
     return counts.pop()
 
 
-_BLAS = None  # created on first use: inspecting the loaded libraries costs ~0.5 ms
+_BLAS_LIBS = None  # found on first use: inspecting the loaded libraries costs ~0.5 ms
 
 
-def _blas_limit(n: int):
-    global _BLAS
-    if _BLAS is None:
-        _BLAS = ThreadpoolController()
-    return _BLAS.limit(limits=n, user_api="blas")
+@contextlib.contextmanager
+def _one_blas_thread():
+    """BLAS limited to one thread for the block, then restored. The libraries' own get/set
+    calls (~1 us) rather than threadpoolctl's limit(), which re-inspects them (~25 us, as
+    long as a small model's step)."""
+    global _BLAS_LIBS
+    if _BLAS_LIBS is None:
+        _BLAS_LIBS = ThreadpoolController().select(user_api="blas").lib_controllers
+    before = [lib.get_num_threads() for lib in _BLAS_LIBS]
+    for lib, k in zip(_BLAS_LIBS, before):
+        if k != 1:
+            lib.set_num_threads(1)
+    try:
+        yield
+    finally:
+        for lib, k in zip(_BLAS_LIBS, before):
+            if k != 1:
+                lib.set_num_threads(k)
 
 
 # Below this many activation elements per chunk a worker thread costs more than it saves
 # (start-up, and the GIL held between numpy calls): a small model or batch runs in one chunk.
 _MIN_CHUNK_ELEMENTS = 1 << 18
+_CPUS = os.cpu_count() or 1
 
 
 def _split(n: int, threads: int | None, per_sample: int = _MIN_CHUNK_ELEMENTS) -> list[tuple[int, int]]:
     """Sample chunks for worker threads; small batches are not worth a thread's start-up.
 
     per_sample is the number of activation elements one sample produces."""
-    threads = min(threads or os.cpu_count() or 1, 8, n * per_sample // _MIN_CHUNK_ELEMENTS)
+    threads = min(threads or _CPUS, 8, n * per_sample // _MIN_CHUNK_ELEMENTS)
     if n < 2 or threads < 2:
         return [(0, n)]
     bounds = np.linspace(0, n, threads + 1).astype(int)
@@ -152,10 +208,10 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
-def _run_batch(prog: Program, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
+def _run_batch(prog: Program, plan: _Compiled, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
     env = _const_env(prog)
     env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
-    _execute(prog, env, stop - start)
+    _execute(prog, env, stop - start, plan)
     return {k: env[k] for k in names}
 
 
@@ -165,27 +221,26 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
 
     Large batches are split over `threads` worker threads (default: the CPU count)."""
     n = check_inputs(prog, inputs)
-    if is_batch_vectorizable(prog):
-        names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
-        per_sample = sum(math.prod(t.shape) for t in prog.tensors.values() if t.kind != "const")
-        chunks = _split(n, threads, per_sample)
+    plan = _compiled(prog)
+    names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
+    if plan.vectorizable:
+        chunks = _split(n, threads, plan.per_sample)
         # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
         # several times slower than one thread (measured), and fight the chunk threads.
-        with _blas_limit(1):
+        with _one_blas_thread():
             if len(chunks) == 1:
-                return _run_batch(prog, inputs, names, 0, n)
+                return _run_batch(prog, plan, inputs, names, 0, n)
             # numpy releases the GIL inside its kernels: sample chunks run in parallel threads,
             # the first one on this thread
-            futures = [_pool().submit(_run_batch, prog, inputs, names, *c) for c in chunks[1:]]
-            parts = [_run_batch(prog, inputs, names, *chunks[0])] + [f.result() for f in futures]
+            futures = [_pool().submit(_run_batch, prog, plan, inputs, names, *c) for c in chunks[1:]]
+            parts = [_run_batch(prog, plan, inputs, names, *chunks[0])] + [f.result() for f in futures]
         return {k: np.concatenate([p[k] for p in parts]) for k in names}
     per_sample: list[dict[str, np.ndarray]] = []
     for i in range(n):
         env = _const_env(prog)
         env.update({k: np.asarray(inputs[k][i]).reshape(prog.tensors[k].shape) for k in prog.inputs})
-        _execute(prog, env, None)
+        _execute(prog, env, None, plan)
         per_sample.append(env)
-    names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
     result = {}
     for k in names:
         stacked = np.stack([env[k] for env in per_sample])

@@ -35,18 +35,37 @@ def _scratch(tag: str, shape, dtype) -> np.ndarray:
 
     A fresh large array costs a page fault per 4 KiB (the allocator maps and unmaps it each
     time): measured, as much time as the arithmetic on it. Distinct tags for temporaries that
-    are alive at the same time.
+    are alive at the same time. The view of each (shape, dtype) is kept too: building it
+    costs a few microseconds, as much as a small tensor's whole arithmetic.
     """
+    views = getattr(_WORK, "views", None)
+    if views is None:
+        views = _WORK.views = {}
+        _WORK.bufs = {}
+    key = (tag, shape, dtype)
+    view = views.get(key)
+    if view is not None:
+        return view
     nbytes = math.prod(shape) * np.dtype(dtype).itemsize
     if nbytes > _SCRATCH_MAX:  # not kept: a huge batch must not pin its memory
         return np.empty(shape, dtype=dtype)
-    bufs = getattr(_WORK, "bufs", None)
-    if bufs is None:
-        bufs = _WORK.bufs = {}
-    buf = bufs.get(tag)
+    buf = _WORK.bufs.get(tag)
     if buf is None or buf.size < nbytes:
-        buf = bufs[tag] = np.empty(max(nbytes, 1), dtype=np.uint8)
-    return buf[:nbytes].view(dtype).reshape(shape)
+        buf = _WORK.bufs[tag] = np.empty(max(nbytes, 1), dtype=np.uint8)
+        for k in [k for k in views if k[0] == tag]:  # views of the old, smaller buffer
+            del views[k]
+    if len(views) > 4096:  # bounded: shapes vary with the batch size
+        views.clear()
+    view = views[key] = buf[:nbytes].view(dtype).reshape(shape)
+    return view
+
+
+# np.clip's own ufunc: the np.clip wrapper costs ~4 us a call, as much as clipping a
+# 16k-element array
+try:
+    from numpy._core.umath import clip as _clip
+except ImportError:  # numpy < 2
+    _clip = np.clip
 
 
 def _clamp8(v: np.ndarray, lo: int = -128, hi: int = 127) -> np.ndarray:
@@ -157,6 +176,21 @@ class _Requant:
             self.bias = bias.astype(np.float64).reshape(shape)
             self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
 
+    def _tiles(self, shape):
+        """f and c broadcast to a whole accumulator of `shape` when the channel axis is last
+        (fc): numpy is ~1.5-2x slower broadcasting a short row over many rows than reading
+        a full array. Kept per shape, for small accumulators only."""
+        if len(shape) < 2 or self.f.ndim != 1 or math.prod(shape) > (1 << 17):
+            return self.f, self.c
+        tiles = self.__dict__.setdefault("tiles", {})
+        pair = tiles.get(shape)
+        if pair is None:
+            if len(tiles) > 16:
+                tiles.clear()
+            pair = tiles[shape] = (np.ascontiguousarray(np.broadcast_to(self.f, shape)),
+                                   np.ascontiguousarray(np.broadcast_to(self.c, shape)))
+        return pair
+
     def __call__(self, acc: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
         """int8 result of acc, written into `out` (an int8 array of acc's shape) if given."""
         if self.mode == "int":
@@ -164,17 +198,14 @@ class _Requant:
             y = _clamp8(y + self.y_zp, self.act_min, self.act_max)
         else:
             u = _scratch("requant", acc.shape, np.float64)
-            np.multiply(acc, self.f, out=u)  # a float32 acc is widened exactly first
-            u += self.c
+            f, c = self._tiles(acc.shape)
+            np.multiply(acc, f, out=u)  # a float32 acc is widened exactly first
+            np.add(u, c, out=u)
             if self.mode == "fused":
-                # clip in float64 (the loop is forced), then the truncating cast to uint8
+                # clip in float64, then the truncating cast to uint8
                 y = (np.empty(acc.shape, dtype=np.int8) if out is None else out).view(np.uint8)
-                lo, hi = self.act_min + 128, self.act_max + 128
-                if u.size >= (1 << 14):  # one pass; np.clip's wrapper costs ~6 us a call
-                    np.clip(u, lo, hi, out=y, casting="unsafe", dtype=np.float64)
-                else:
-                    np.maximum(u, lo, out=u)
-                    np.minimum(u, hi, out=y, casting="unsafe", dtype=np.float64)
+                _clip(u, self.act_min + 128, self.act_max + 128, out=u)
+                np.copyto(y, u, casting="unsafe")
                 y ^= 0x80
                 return y.view(np.int8)
             np.floor(u, out=u)
@@ -322,19 +353,28 @@ def _product(plan: _Gemm, cols: np.ndarray) -> np.ndarray:
 
 
 def conv(x, weight, bias, multiplier, shift, p, rounding):
-    """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis.
+    """x (N, C, H, W) int8 -> (N, Co, Ho, Wo) int8; grouped/depthwise via the group axis."""
+    return conv_planned(x, conv_plan(weight, bias, multiplier, shift, p, rounding), weight.shape, p)
+
+
+def conv_plan(weight, bias, multiplier, shift, p, rounding) -> _Gemm:
+    """The prepared constants of a conv step (for conv_planned)."""
+    return _gemm(weight, bias, multiplier, shift, p, rounding, p["groups"], (weight.shape[0], 1, 1))
+
+
+def conv_planned(x, plan: _Gemm, weight_shape, p):
+    """conv() with its constants prepared by conv_plan.
 
     One product per group over all samples: weight (G, Co/G, K) @ columns (G, K, N*L),
     K = C/G * taps, then the requantization on the channel-major (Co, N, L) result.
     """
     n = x.shape[0]
-    co = weight.shape[0]
+    co = weight_shape[0]
     g = p["groups"]
-    plan = _gemm(weight, bias, multiplier, shift, p, rounding, g, (co, 1, 1))
     xp = _pad4(x, p["pads"], p["x_zp"], tag="pad")
-    if weight.shape[1] == 1 and g == co and tuple(p["strides"]) == (1, 1):
-        return _depthwise_stride1(xp, plan, weight.shape[2:], p["dilations"])
-    cols, out_hw, pitch = _im2col(xp, weight.shape[2:], p["strides"], p["dilations"], plan.dtype)
+    if weight_shape[1] == 1 and g == co and tuple(p["strides"]) == (1, 1):
+        return _depthwise_stride1(xp, plan, weight_shape[2:], p["dilations"])
+    cols, out_hw, pitch = _im2col(xp, weight_shape[2:], p["strides"], p["dilations"], plan.dtype)
     length = cols.shape[-1]
     acc = _product(plan, cols.reshape(g, -1, n * length))
     y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), np.int8))
@@ -374,8 +414,20 @@ def _depthwise_stride1(xp: np.ndarray, plan: _Gemm, kernel, dilations) -> np.nda
 
 def fc(x, weight, bias, multiplier, shift, p, rounding):
     """x (..., K) -> (..., N): rows are all leading dimensions; x_zp folded into the bias."""
-    plan = _gemm(weight, bias, multiplier, shift, p, rounding, None, (weight.shape[0],))
-    return plan.requant(x.astype(plan.dtype) @ plan.wmat)
+    return fc_planned(x, fc_plan(weight, bias, multiplier, shift, p, rounding))
+
+
+def fc_plan(weight, bias, multiplier, shift, p, rounding) -> _Gemm:
+    """The prepared constants of an fc step (for fc_planned)."""
+    return _gemm(weight, bias, multiplier, shift, p, rounding, None, (weight.shape[0],))
+
+
+def fc_planned(x, plan: _Gemm):
+    xf = _scratch("cols", x.shape, plan.dtype)
+    np.copyto(xf, x)
+    acc = _scratch("acc", x.shape[:-1] + plan.wmat.shape[-1:], plan.dtype)
+    np.matmul(xf, plan.wmat, out=acc)
+    return plan.requant(acc)
 
 
 # ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
@@ -499,8 +551,18 @@ def concat(xs, p, rounding):
 def lut(x, table):
     if not _is_int8(x):
         return table[x.astype(np.int16) + 128]
-    # the same table reordered by bit pattern: entry u holds table[int8(u) + 128]
-    return _lookup1(table[_INT8_BY_BITS.astype(np.int16) + 128], x)
+    return lut_planned(x, lut_plan(table))
+
+
+def lut_plan(table: np.ndarray) -> np.ndarray:
+    """The 256-entry table (indexed by value + 128) reordered by bit pattern: entry u holds
+    table[int8(u) + 128], so lookups need no +128 pass."""
+    return table[_INT8_BY_BITS.astype(np.int16) + 128]
+
+
+def lut_planned(x: np.ndarray, bit_table: np.ndarray) -> np.ndarray:
+    """lut() of an int8 x with the table prepared by lut_plan."""
+    return _lookup1(bit_table, x)
 
 
 def maxpool(x, p):
