@@ -3,7 +3,8 @@
 The float model runs in onnxruntime with the tensors to calibrate exposed as outputs, one
 batch at a time; each batch updates per-tensor statistics and is dropped. MinMax needs one
 pass. Histogram methods (percentile, entropy, mse) take a second pass over fixed-range
-histograms (2048 bins spanning the first pass's min..max), so nothing grows with the set.
+histograms (2048 bins spanning the first pass's min..max; 16384 for percentile, whose
+thresholds sit in the sparse tails), so nothing grows with the set.
 """
 
 from __future__ import annotations
@@ -19,6 +20,11 @@ from edgevio.onnxutil import graph_inputs
 
 METHODS = ("minmax", "percentile", "entropy", "mse")
 BINS = 2048
+# Percentile thresholds are bin edges deep in the tails: 2048 bins over a signed range rounded
+# them out by up to 1/1024 of a side. onnxruntime's |x| histogram has at least 2048 bins per
+# side (its width is set by the first batch, then extended); 8192 per side is finer than that.
+# 128 KiB per tensor, independent of the set size.
+PERCENTILE_BINS = 16384
 
 
 @dataclass
@@ -35,18 +41,19 @@ class TensorStats:
             self.lo = min(self.lo, float(a.min()))
             self.hi = max(self.hi, float(a.max()))
 
-    def start_histogram(self) -> None:
+    def start_histogram(self, bins: int = BINS) -> None:
         lo, hi = min(self.lo, 0.0), max(self.hi, 0.0)
         if hi - lo < 1e-12:
             hi = lo + 1e-12
         self.edges = (lo, hi)
-        self.hist = np.zeros(BINS, dtype=np.int64)
+        self.hist = np.zeros(bins, dtype=np.int64)
 
     def update_histogram(self, a: np.ndarray) -> None:
         lo, hi = self.edges
-        idx = ((a.ravel().astype(np.float64) - lo) * (BINS / (hi - lo))).astype(np.int64)
-        np.clip(idx, 0, BINS - 1, out=idx)
-        self.hist += np.bincount(idx, minlength=BINS)
+        n = len(self.hist)
+        idx = ((a.ravel().astype(np.float64) - lo) * (n / (hi - lo))).astype(np.int64)
+        np.clip(idx, 0, n - 1, out=idx)
+        self.hist += np.bincount(idx, minlength=n)
 
 
 def batchable_model(model: onnx.ModelProto) -> onnx.ModelProto | None:
@@ -141,8 +148,9 @@ def collect(model: onnx.ModelProto, tensors: list[str], calib: dict[str, np.ndar
         for t in tensors:
             stats[t].update_minmax(out[t])
     if method != "minmax":
+        bins = PERCENTILE_BINS if method == "percentile" else BINS
         for s in stats.values():
-            s.start_histogram()
+            s.start_histogram(bins)
         for out in runner.run(calib):
             for t in tensors:
                 stats[t].update_histogram(out[t])
@@ -153,8 +161,8 @@ def collect(model: onnx.ModelProto, tensors: list[str], calib: dict[str, np.ndar
 
 def _centers(s: TensorStats) -> np.ndarray:
     lo, hi = s.edges
-    width = (hi - lo) / BINS
-    return lo + (np.arange(BINS) + 0.5) * width
+    n = len(s.hist)
+    return lo + (np.arange(n) + 0.5) * ((hi - lo) / n)
 
 
 def range_for(s: TensorStats, method: str, percentile: float) -> tuple[float, float]:
@@ -173,10 +181,20 @@ def range_for(s: TensorStats, method: str, percentile: float) -> tuple[float, fl
 
 
 def _percentile_range(s: TensorStats, p: float) -> tuple[float, float]:
+    """Keep p% of the values: clip (100 - p)% of them in all, as onnxruntime does (this used to
+    clip (100 - p)% on each tail, twice as much on signed tensors).
+
+    A tensor with both signs loses half of that on each tail (onnxruntime's asymmetric rule;
+    its default folds both tails into one |x| threshold);
+    a one-signed tensor (after Relu) loses it all on its one tail, as under either rule.
+    Each threshold is the bin edge just outside the quantile, so at most that much is clipped.
+    """
     cdf = np.cumsum(s.hist) / s.hist.sum()
     lo_e, hi_e = s.edges
-    width = (hi_e - lo_e) / BINS
+    width = (hi_e - lo_e) / len(s.hist)
     tail = (100.0 - p) / 100.0
+    if s.lo < 0 < s.hi:
+        tail /= 2
     lo_bin = int(np.searchsorted(cdf, tail, side="left"))
     hi_bin = int(np.searchsorted(cdf, 1.0 - tail, side="left"))
     lo = lo_e + lo_bin * width if s.lo < 0 else s.lo
