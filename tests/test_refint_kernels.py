@@ -330,7 +330,7 @@ def test_elementwise_tables_with_a_single_value_operand(rounding):
             assert got.shape == want.shape and np.array_equal(got, want)
 
 
-@pytest.mark.parametrize("rows", [5, 6000])  # both clip implementations (small / large arrays)
+@pytest.mark.parametrize("rows", [5, 6000])
 @pytest.mark.parametrize("y_zp,act", [(-128, (-128, 127)), (127, (-128, 127)), (3, (-20, 60))])
 def test_fused_requant_large_arrays_equal_vectorized_integer_path(rows, y_zp, act):
     rng = np.random.default_rng(rows + y_zp + 200)

@@ -6,7 +6,6 @@ no step moves it, all samples run at once (vectorized); otherwise sample by samp
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import math
 import os
@@ -14,10 +13,10 @@ import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
-from threadpoolctl import ThreadpoolController
 
 from edgevio.errors import UserError
 from edgevio.lower.program import Program, Step
+from edgevio.refint import blas
 from edgevio.refint import kernels as K
 
 
@@ -153,29 +152,6 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
     return counts.pop()
 
 
-_BLAS_LIBS = None  # found on first use: inspecting the loaded libraries costs ~0.5 ms
-
-
-@contextlib.contextmanager
-def _one_blas_thread():
-    """BLAS limited to one thread for the block, then restored. The libraries' own get/set
-    calls (~1 us) rather than threadpoolctl's limit(), which re-inspects them (~25 us, as
-    long as a small model's step)."""
-    global _BLAS_LIBS
-    if _BLAS_LIBS is None:
-        _BLAS_LIBS = ThreadpoolController().select(user_api="blas").lib_controllers
-    before = [lib.get_num_threads() for lib in _BLAS_LIBS]
-    for lib, k in zip(_BLAS_LIBS, before):
-        if k != 1:
-            lib.set_num_threads(1)
-    try:
-        yield
-    finally:
-        for lib, k in zip(_BLAS_LIBS, before):
-            if k != 1:
-                lib.set_num_threads(k)
-
-
 # Below this many activation elements per chunk a worker thread costs more than it saves
 # (start-up, and the GIL held between numpy calls): a small model or batch runs in one chunk.
 _MIN_CHUNK_ELEMENTS = 1 << 18
@@ -225,9 +201,8 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
     names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
     if plan.vectorizable:
         chunks = _split(n, threads, plan.per_sample)
-        # One BLAS thread per chunk: OpenBLAS's own threads on these skinny products are
-        # several times slower than one thread (measured), and fight the chunk threads.
-        with _one_blas_thread():
+        # One BLAS thread per chunk (see blas); a single chunk may give a product them all
+        with blas.one_thread(allow=_CPUS if len(chunks) == 1 else 1):
             if len(chunks) == 1:
                 return _run_batch(prog, plan, inputs, names, 0, n)
             # numpy releases the GIL inside its kernels: sample chunks run in parallel threads,

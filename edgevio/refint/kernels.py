@@ -14,6 +14,7 @@ import time
 
 import numpy as np
 
+from edgevio.refint import blas
 from edgevio.refint.arith import float_path_ok, requant_float
 from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
 
@@ -252,6 +253,8 @@ class _Gemm:
         zp = p["x_zp"]
         self.dtype = _gemm_dtype(weight)
         self.orientation: dict = {}  # product shape -> "normal" / "transposed", see _product
+        self.small = threading.local()  # per-thread buffers of _fc_small
+        self.blas_threads: dict = {}  # (shape, budget) -> BLAS threads, see _fc_product
         if groups is None:  # fc: x (rows, K) @ weight.T
             self.wmat = weight.astype(self.dtype).T
         else:  # conv: (G, Co/G, C/G * taps)
@@ -423,11 +426,75 @@ def fc_plan(weight, bias, multiplier, shift, p, rounding) -> _Gemm:
 
 
 def fc_planned(x, plan: _Gemm):
+    if plan.requant.mode == "fused" and math.prod(x.shape[:-1]) * plan.wmat.shape[-1] <= _FC_SMALL:
+        return _fc_small(x, plan)
     xf = _scratch("cols", x.shape, plan.dtype)
     np.copyto(xf, x)
     acc = _scratch("acc", x.shape[:-1] + plan.wmat.shape[-1:], plan.dtype)
     np.matmul(xf, plan.wmat, out=acc)
     return plan.requant(acc)
+
+
+_FC_SMALL = 1 << 17  # output elements
+
+
+def _fc_product(plan: _Gemm, xf: np.ndarray, acc: np.ndarray) -> None:
+    """acc = xf @ plan.wmat, on the number of BLAS threads measured fastest for this shape.
+
+    A small dense product can run up to 2x faster on two BLAS threads where a conv's skinny
+    one runs several times slower (see blas): the first call for a shape and thread budget
+    times each count and remembers the winner. Every count gives the same exact values."""
+    budget = blas.allowed()
+    if budget == 1:
+        np.matmul(xf, plan.wmat, out=acc)
+        return
+    key = (xf.shape, budget)
+    best = plan.blas_threads.get(key)
+    if best is None:
+        times = {}
+        for k in (1, budget, 1, budget):
+            blas.set_threads(k)
+            start = time.perf_counter()
+            np.matmul(xf, plan.wmat, out=acc)
+            times[k] = min(times.get(k, np.inf), time.perf_counter() - start)
+        blas.set_threads(1)
+        best = plan.blas_threads[key] = min(times, key=times.get)
+    if best == 1:
+        np.matmul(xf, plan.wmat, out=acc)
+        return
+    blas.set_threads(best)
+    try:
+        np.matmul(xf, plan.wmat, out=acc)
+    finally:
+        blas.set_threads(1)
+
+
+def _fc_small(x, plan: _Gemm):
+    """fc_planned for a small output in the fused requantization mode, the same arithmetic
+    as _Requant.__call__ with its buffers and tiles found by one lookup: with tensors this
+    small, each kernel's Python bookkeeping costs as much as its arithmetic."""
+    by_shape = getattr(plan.small, "by_shape", None)
+    if by_shape is None:
+        by_shape = plan.small.by_shape = {}
+    bufs = by_shape.get(x.shape)
+    if bufs is None:
+        if len(by_shape) > 16:
+            by_shape.clear()
+        acc_shape = x.shape[:-1] + plan.wmat.shape[-1:]
+        f, c = plan.requant._tiles(acc_shape)
+        bufs = by_shape[x.shape] = (np.empty(x.shape, plan.dtype), np.empty(acc_shape, plan.dtype),
+                                    np.empty(acc_shape, np.float64), f, c)
+    xf, acc, u, f, c = bufs
+    rq = plan.requant
+    np.copyto(xf, x)
+    _fc_product(plan, xf, acc)
+    np.multiply(acc, f, out=u)
+    np.add(u, c, out=u)
+    _clip(u, rq.act_min + 128, rq.act_max + 128, out=u)
+    y = np.empty(acc.shape, dtype=np.uint8)
+    np.copyto(y, u, casting="unsafe")
+    y ^= 0x80
+    return y.view(np.int8)
 
 
 # ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
@@ -556,7 +623,8 @@ def lut(x, table):
 
 def lut_plan(table: np.ndarray) -> np.ndarray:
     """The 256-entry table (indexed by value + 128) reordered by bit pattern: entry u holds
-    table[int8(u) + 128], so lookups need no +128 pass."""
+    table[int8(u) + 128], so lookups need no +128 pass. (A 65536-entry table over byte
+    pairs was measured: only ~10% faster, its gathers miss the L1 cache.)"""
     return table[_INT8_BY_BITS.astype(np.int16) + 128]
 
 
