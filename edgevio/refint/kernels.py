@@ -452,19 +452,23 @@ def _fc_product(plan: _Gemm, xf: np.ndarray, acc: np.ndarray) -> None:
     best = plan.blas_threads.get(key)
     if best is None:
         times = {}
-        for k in (1, budget, 1, budget):
-            blas.set_threads(k)
+        for k in (1, budget, 1, budget, 1, budget):
             start = time.perf_counter()
-            np.matmul(xf, plan.wmat, out=acc)
+            _product_on(k, xf, plan.wmat, acc)
             times[k] = min(times.get(k, np.inf), time.perf_counter() - start)
-        blas.set_threads(1)
-        best = plan.blas_threads[key] = min(times, key=times.get)
-    if best == 1:
-        np.matmul(xf, plan.wmat, out=acc)
+        # more threads only for a clear gain: they cost a wake-up the timing may miss
+        best = plan.blas_threads[key] = budget if times[budget] < 0.8 * times[1] else 1
+    _product_on(best, xf, plan.wmat, acc)
+
+
+def _product_on(threads: int, a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
+    """out = a @ b on `threads` BLAS threads, then back to one."""
+    if threads == 1:
+        np.matmul(a, b, out=out)
         return
-    blas.set_threads(best)
+    blas.set_threads(threads)
     try:
-        np.matmul(xf, plan.wmat, out=acc)
+        np.matmul(a, b, out=out)
     finally:
         blas.set_threads(1)
 
