@@ -83,3 +83,19 @@ def test_fc_blas_thread_choice_never_changes_a_value():
     assert all(np.array_equal(g.astype(np.int64), want) for g in got)
     assert inside == [1] * len(inside)  # a product puts BLAS back to one thread
     assert blas.allowed() == 1
+
+
+def test_large_runs_go_block_by_block_with_the_same_values(monkeypatch):
+    from edgevio.refint import interpreter
+
+    prog = testmodels.convnet(rounding="single")
+    x = _inputs(prog, n=23, seed=4)
+    whole = run_program(prog, x)
+    per_sample = _compiled(prog).per_sample
+    monkeypatch.setattr(interpreter, "_BLOCK_ELEMENTS", per_sample * 5)  # blocks of 5 samples
+    calls = []
+    real = interpreter._run_batch
+    monkeypatch.setattr(interpreter, "_run_batch", lambda *a: calls.append(a[-1] - a[-2]) or real(*a))
+    blocked = run_program(prog, x)
+    assert max(calls) <= 5 and sum(calls) == 23
+    assert all(np.array_equal(whole[k], blocked[k]) for k in whole)

@@ -107,6 +107,14 @@ class _Compiled:
                       for s in prog.steps]
         self.vectorizable = not any(_moves_batch(prog, s) for s in prog.steps)
         self.per_sample = sum(math.prod(t.shape) for t in prog.tensors.values() if t.kind != "const")
+        # Per step, the activations it reads for the last time: dropped after it unless every
+        # tensor is kept, so a run holds only the live ones (the arena planner's liveness).
+        last_use = {name: i for i, s in enumerate(prog.steps) for name in s.inputs}
+        keep = set(prog.outputs) | {k for k, t in prog.tensors.items() if t.kind == "const"}
+        self.dead_after = [[] for _ in prog.steps]
+        for name, i in last_use.items():
+            if name not in keep:
+                self.dead_after[i].append(name)
 
 
 def _compiled(prog: Program) -> _Compiled:
@@ -122,11 +130,17 @@ def _compiled(prog: Program) -> _Compiled:
     return plan
 
 
-def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None, plan: _Compiled | None = None) -> None:
-    """Run every step; n is the batch size in vectorized mode, None in per-sample mode."""
-    for run, inputs, output, shape in (plan or _compiled(prog)).steps:
+def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None, plan: _Compiled | None = None,
+             free: bool = False) -> None:
+    """Run every step; n is the batch size in vectorized mode, None in per-sample mode.
+    free: drop each activation after its last reader (env keeps the outputs only)."""
+    plan = plan or _compiled(prog)
+    for (run, inputs, output, shape), dead in zip(plan.steps, plan.dead_after):
         y = run([env[name] for name in inputs], n)
         env[output] = np.ascontiguousarray(y.reshape(_runtime_shape(shape, n)), dtype=np.int8)
+        if free:
+            for name in dead:
+                del env[name]
 
 
 def _const_env(prog: Program) -> dict[str, np.ndarray]:
@@ -156,6 +170,9 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
 # (start-up, and the GIL held between numpy calls): a small model or batch runs in one chunk.
 _MIN_CHUNK_ELEMENTS = 1 << 18
 _CPUS = os.cpu_count() or 1
+# Activation elements of one block of samples (int8; the kernels' float temporaries are a
+# few times larger): beyond it run_program goes block by block.
+_BLOCK_ELEMENTS = 1 << 25
 
 
 def _split(n: int, threads: int | None, per_sample: int = _MIN_CHUNK_ELEMENTS) -> list[tuple[int, int]]:
@@ -187,7 +204,7 @@ def _pool() -> ThreadPoolExecutor:
 def _run_batch(prog: Program, plan: _Compiled, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
     env = _const_env(prog)
     env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
-    _execute(prog, env, stop - start, plan)
+    _execute(prog, env, stop - start, plan, free=names is prog.outputs)
     return {k: env[k] for k in names}
 
 
@@ -195,10 +212,16 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
                 threads: int | None = None) -> dict[str, np.ndarray]:
     """Execute `prog` on int8 inputs (samples first). Returns the outputs, or every tensor.
 
-    Large batches are split over `threads` worker threads (default: the CPU count)."""
+    Large batches are split over `threads` worker threads (default: the CPU count), and
+    very large ones run block by block (memory stays bounded unless keep_all)."""
     n = check_inputs(prog, inputs)
     plan = _compiled(prog)
     names = [k for k, t in prog.tensors.items() if t.kind != "const"] if keep_all else prog.outputs
+    block = max(1, _BLOCK_ELEMENTS // max(plan.per_sample, 1))
+    if not keep_all and n > block:
+        parts = [run_program(prog, {k: inputs[k][i:i + block] for k in prog.inputs}, threads=threads)
+                 for i in range(0, n, block)]
+        return {k: np.concatenate([p[k] for p in parts]) for k in names}
     if plan.vectorizable:
         chunks = _split(n, threads, plan.per_sample)
         # One BLAS thread per chunk (see blas); a single chunk may give a product them all
