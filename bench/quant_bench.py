@@ -71,11 +71,18 @@ def _sqnr(float_path, q_path, data) -> float:
     return float(10 * np.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
 
 
+# The child's own peak: VmHWM of its address space. (ru_maxrss is not: Linux carries the
+# forking parent's resident size over exec, so a child of this torch-laden process reported
+# ~570 MiB for a quantize that peaks at ~160.)
 _RSS_SCRIPT = """
 import resource, sys
 from edgevio.quant.quantize import quantize
 quantize(sys.argv[1], sys.argv[2], sys.argv[3])
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+try:
+    hwm = [l for l in open("/proc/self/status") if l.startswith("VmHWM:")][0]
+    print(int(hwm.split()[1]))
+except OSError:
+    print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
