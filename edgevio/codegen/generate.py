@@ -22,9 +22,9 @@ from edgevio.codegen import emit, safety, vectors
 from edgevio.codegen.targets import TargetProfile
 from edgevio.lower import arena
 from edgevio.errors import UserError
+from edgevio.resources import share_dir
 from edgevio.lower.program import Program
 
-FIRMWARE = Path(__file__).resolve().parents[2] / "firmware"
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 BOARD_FILES = ["board.h", "host/board_host.c", "an547/startup.c", "an547/uart.c", "an547/uart.h", "an547/link.ld",
                "stm32n6570-dk/startup.c", "stm32n6570-dk/uart.c", "stm32n6570-dk/uart.h", "stm32n6570-dk/link.ld"]
@@ -89,9 +89,9 @@ def render(program: Program, target: TargetProfile, inputs: dict[str, np.ndarray
                      ("weights.c.j2", "weights.c"), ("main.c.j2", "main.c"), ("Makefile.j2", "Makefile")):
         files[out] = env.get_template(tpl).render(**ctx).encode()
     for k in KERNEL_HEADERS + cm.kernel_files:
-        files[f"kernels/{k}"] = (FIRMWARE / "kernels" / k).read_bytes()
+        files[f"kernels/{k}"] = (share_dir("firmware") / "kernels" / k).read_bytes()
     for b in BOARD_FILES:
-        files[f"board/{b}"] = (FIRMWARE / "boards" / b).read_bytes()
+        files[f"board/{b}"] = (share_dir("firmware") / "boards" / b).read_bytes()
 
     vecs = inputs if inputs is not None else random_vectors(program, n_vectors, seed)
     expected = run_program(program, vecs)

@@ -8,8 +8,8 @@ from pathlib import Path
 from typing import Any
 
 from edgevio.errors import UserError
+from edgevio.resources import share_dir
 
-PROFILE_DIR = Path(__file__).resolve().parents[2] / "target_profiles"
 
 
 @dataclass
@@ -22,12 +22,16 @@ class TargetProfile:
     raw: dict[str, Any] = field(default_factory=dict)
 
 
+def profile_dir() -> Path:
+    return share_dir("target_profiles")
+
+
 def available() -> list[str]:
-    return sorted(p.stem for p in PROFILE_DIR.glob("*.toml"))
+    return sorted(p.stem for p in profile_dir().glob("*.toml"))
 
 
 def load(name: str) -> TargetProfile:
-    path = PROFILE_DIR / f"{name}.toml"
+    path = profile_dir() / f"{name}.toml"
     if not path.is_file():
         raise UserError(f"unknown target {name!r} (known: {', '.join(available())}).")
     try:
