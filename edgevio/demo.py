@@ -102,9 +102,14 @@ def main(argv: list[str]) -> int:
     def float_raw(x):
         return run_onnxruntime(build / "model.onnx", {input_name: x})[out_name]
 
+    # The graph outputs the pose increment (metadata edgevio.output_kind): the host composes
+    # the absolute pose in float, as the Cortex-M does after the NPU.
+    from edgevio.zoo.postprocess import composer_from_metadata
+
+    compose = composer_from_metadata(meta)
     ids, stamps = held["sequence_ids"], held["timestamps"]
-    est = {"int8": rollout_with(int8_raw, held["inputs"], ids, mean, scale),
-           "float": rollout_with(float_raw, held["inputs"], ids, mean, scale)}
+    est = {"int8": rollout_with(int8_raw, held["inputs"], ids, mean, scale, compose),
+           "float": rollout_with(float_raw, held["inputs"], ids, mean, scale, compose)}
     dr = np.empty_like(est["int8"])
     for s in np.unique(ids):
         ix = np.flatnonzero(ids == s)

@@ -3,7 +3,11 @@
 The exported graph is the deployment graph: batch 1, static shapes, opset >= 17, eval
 mode, BatchNorm folded (into the preceding Conv/Linear where there is one, otherwise into
 a constant per-channel Mul + Add), and no pose post-processing unless asked: the
-quaternion normalization (Sqrt, Div) runs on the host. Bytes are deterministic: the same
+quaternion normalization (Sqrt, Div) runs on the host. A model that declares a pose
+increment (output_kind "pose_increment", seed 000's residual variants) exports only the
+increment graph (forward_increment): the host composes the absolute pose in float
+(edgevio.zoo.postprocess.compose_pose_np), as the metadata edgevio.output_kind and
+edgevio.compose say, so the int8 output spans one step's motion, not the trajectory. Bytes are deterministic: the same
 model and options give the same file (no timestamps, no paths; metadata is sorted JSON).
 Uses the TorchScript exporter (dynamo=False): the dynamo one needs onnxscript.
 """
@@ -120,8 +124,12 @@ def to_onnx(loaded: LoadedModel, opset: int = MIN_OPSET, with_postprocess: bool 
         raise UserError(f"--opset {opset} is too old: edgevio exports opset {MIN_OPSET} or newer.")
     model = deploy_form(loaded.model)
     has_raw = hasattr(model, "forward_raw")
-    if has_raw and not with_postprocess:
+    increment = output_kind(model, with_postprocess) == "pose_increment"
+    if increment:
+        model.forward = model.forward_increment  # the NPU's part; the host composes the pose
+    elif has_raw and not with_postprocess:
         model.forward = model.forward_raw  # on the private deploy copy: trace the raw pose
+    output_names = list(model.deploy_output_names if increment else model.output_names)
     module = model
     feeds = example_inputs(model)
     args = tuple(torch.from_numpy(feeds[n]) for n, _ in model.input_spec)
@@ -131,7 +139,7 @@ def to_onnx(loaded: LoadedModel, opset: int = MIN_OPSET, with_postprocess: bool 
         try:
             torch.onnx.export(module, args, buf, dynamo=False, opset_version=opset,
                               input_names=[n for n, _ in model.input_spec],
-                              output_names=list(model.output_names), do_constant_folding=True)
+                              output_names=output_names, do_constant_folding=True)
         except Exception as exc:  # e.g. an opset the exporter does not know
             raise UserError(f"cannot export {loaded.name} at opset {opset}: {str(exc).splitlines()[0]}") from None
     proto = onnx.load_from_string(buf.getvalue())
@@ -146,6 +154,11 @@ def to_onnx(loaded: LoadedModel, opset: int = MIN_OPSET, with_postprocess: bool 
     }
     if has_raw:
         meta["edgevio.quaternion_order"] = "xyzw"
+        meta["edgevio.output_kind"] = "pose_increment" if increment else "pose"
+    if increment:
+        meta["edgevio.compose"] = json.dumps(model.compose_metadata(), sort_keys=True)
+        meta["edgevio.postprocess"] = ("host: compose with the previous pose (edgevio.compose), "
+                                       "then pose[3:7] /= (||pose[3:7]||_2 + 1e-7)")
     if loaded.scaler is not None:
         meta["edgevio.input_scaler"] = json.dumps(loaded.scaler, sort_keys=True)
     del proto.metadata_props[:]
@@ -153,6 +166,18 @@ def to_onnx(loaded: LoadedModel, opset: int = MIN_OPSET, with_postprocess: bool 
         proto.metadata_props.add(key=k, value=meta[k])
     onnx.checker.check_model(proto, full_check=True)
     return proto.SerializeToString(deterministic=True), module
+
+
+def output_kind(model, with_postprocess: bool = False) -> str:
+    """"pose_increment" when the exported graph of `model` is its increment part
+    (forward_increment; the host composes the pose), else "pose" (or the model's outputs).
+
+    A model declares the split by an output_kind property; --with-postprocess exports the
+    whole absolute, normalized pose in the graph instead.
+    """
+    if with_postprocess or not hasattr(model, "forward_increment"):
+        return "pose"
+    return getattr(model, "output_kind", "pose")
 
 
 def _drop_identities(proto) -> None:
@@ -224,6 +249,7 @@ def export(spec: str | Path, output: str | Path, opset: int = MIN_OPSET, with_po
         "output": str(output),
         "opset": opset,
         "postprocess": with_postprocess or not hasattr(loaded.model, "forward_raw"),
+        "output_kind": output_kind(loaded.model, with_postprocess),
         "inputs": [{"name": i.name, "shape": [d.dim_value for d in i.type.tensor_type.shape.dim]}
                    for i in proto.graph.input],
         "outputs": [{"name": o.name, "shape": [d.dim_value for d in o.type.tensor_type.shape.dim]}

@@ -18,7 +18,9 @@ def command(model: str, output: str, opset: int, with_postprocess: bool, json_pa
     """Export MODEL (a zoo name or a checkpoint .pt from `edgevio train`) to ONNX.
 
     Batch 1, static shapes, eval mode, BatchNorm folded, deterministic bytes. The pose
-    normalization is left to the host unless --with-postprocess. onnxruntime must match
+    normalization is left to the host unless --with-postprocess; a residual seed-000 model
+    exports its pose increment, which the host composes with the previous pose (ONNX
+    metadata edgevio.output_kind, edgevio.compose). onnxruntime must match
     PyTorch within 1e-4 (else exit 1, nothing written).
     """
     from edgevio.export import export
@@ -30,6 +32,8 @@ def command(model: str, output: str, opset: int, with_postprocess: bool, json_pa
                f"{report['params']} params)")
     click.echo(f"  inputs: {ins}; outputs: {outs}; post-processing "
                f"{'in graph' if report['postprocess'] else 'on host'}")
+    if report.get("output_kind") == "pose_increment":
+        click.echo("  output: the pose increment; the host composes the absolute pose (metadata edgevio.compose)")
     click.echo("  ops: " + ", ".join(f"{k} x{v}" for k, v in report["op_types"].items()))
     if report["deploy"]:
         bad = report["non_npu_nodes"]

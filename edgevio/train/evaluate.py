@@ -16,11 +16,15 @@ import numpy as np
 
 
 def rollout_with(predict_raw, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray,
-                 scale: np.ndarray) -> np.ndarray:
+                 scale: np.ndarray, compose=None) -> np.ndarray:
     """(N, T, 17) windows in time order per sequence -> (N, 7) fed-back predictions.
 
-    `predict_raw` maps standardized float32 windows (B, T, 17) to raw poses (B, 7): the
-    torch model here, the int8 reference interpreter or the firmware elsewhere.
+    `predict_raw` maps standardized float32 windows (B, T, 17) to raw outputs (B, 7): the
+    torch model here, the int8 reference interpreter or the firmware elsewhere. With
+    `compose` (prev_pose (B, 7) float64, output) -> raw pose, the output is a pose
+    increment (ONNX edgevio.output_kind = pose_increment; postprocess.onnx_composer) that
+    the host composes in float with the previous absolute pose; that absolute pose is what
+    is fed back into the window, as without it.
     """
     from edgevio.zoo.postprocess import normalize_pose_np
 
@@ -34,24 +38,38 @@ def rollout_with(predict_raw, windows: np.ndarray, sequence_ids: np.ndarray, mea
         rows = np.array([seqs[i][k] for i in active])
         x = windows[rows].astype(np.float32)
         x[:, :, -7:] = np.stack([prev[i] for i in active])[:, None, :]
-        out = normalize_pose_np(np.asarray(predict_raw((x - m) / sc), dtype=np.float64))
+        raw = np.asarray(predict_raw((x - m) / sc), dtype=np.float64)
+        if compose is not None:
+            raw = compose(np.stack([prev[i] for i in active]), raw)
+        out = normalize_pose_np(raw)
         preds[rows] = out
         for j, i in enumerate(active):
             prev[i] = out[j]
     return preds
 
 
-def rollout(model, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray, scale: np.ndarray) -> np.ndarray:
-    """The torch model rolled out auto-regressively, as on the device."""
+def rollout(model, windows: np.ndarray, sequence_ids: np.ndarray, mean: np.ndarray, scale: np.ndarray,
+            host_compose: bool = False) -> np.ndarray:
+    """The torch model rolled out auto-regressively, as on the device.
+
+    By default forward_raw composes the pose in the model (float32, the previous pose read
+    back from the window); host_compose=True runs the deployed split instead: the model's
+    increment graph (forward_increment) and the host's float64 composition.
+    """
     import torch
 
+    from edgevio.zoo.postprocess import compose_pose_np
+
     model.eval()
+    split = host_compose and getattr(model, "output_kind", "pose") == "pose_increment"
+    fn = model.forward_increment if split else model.forward_raw
 
     def predict(x):
         with torch.no_grad():
-            return model.forward_raw(torch.from_numpy(np.ascontiguousarray(x))).numpy()
+            return fn(torch.from_numpy(np.ascontiguousarray(x))).numpy()
 
-    return rollout_with(predict, windows, sequence_ids, mean, scale)
+    compose = (lambda prev, out: compose_pose_np(prev, out, model.residual_pose)) if split else None
+    return rollout_with(predict, windows, sequence_ids, mean, scale, compose)
 
 
 def _imu_stream(windows: np.ndarray, stride: int) -> np.ndarray:

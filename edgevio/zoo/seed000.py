@@ -58,7 +58,7 @@ from torch import nn
 
 from edgevio.zoo.blocks import (BODY_UP_TERMS, CROSS_TERMS, BilinearForm, ConvSelfAttention, EncoderBlock,
                                 QuaternionProduct, SoftmaxSelfAttention)
-from edgevio.zoo.postprocess import QUAT_EPS, normalize_pose
+from edgevio.zoo.postprocess import QUAT_EPS, compose_metadata, compose_pose, normalize_pose
 
 PAPER_MLP = (128, 96, 128, 256, 128, 32, 96)
 GYRO_CHANNELS = slice(4, 7)  # gx, gy, gz in the window's channel order (edgevio.data.windows)
@@ -252,31 +252,70 @@ class Seed000VIO(nn.Module):
     def input_spec(self) -> list[tuple[str, tuple[int, ...]]]:
         return [("window", (1, self.seq_len, self.in_channels))]
 
-    def forward_raw(self, window: torch.Tensor) -> torch.Tensor:
-        """(B, T, C) -> (B, 7) with an unnormalized quaternion: the deployed graph."""
-        xt = window.transpose(1, 2)
-        x = self.embed(xt)
-        if self.pos is not None:
-            x = x + self.pos
-        h = self.head(self.pool(self.blocks(x)))
+    @property
+    def output_kind(self) -> str:
+        """What the deployed graph outputs: "pose_increment" for a residual model, else "pose"."""
+        return "pose" if self.residual_pose == "none" else "pose_increment"
+
+    @property
+    def deploy_output_names(self) -> tuple[str, ...]:
+        return ("pose_increment",) if self.output_kind == "pose_increment" else self.output_names
+
+    def forward_increment(self, window: torch.Tensor) -> torch.Tensor:
+        """(B, T, C) -> (B, 7) increment: the deployed graph of a residual model.
+
+        "body": [dp (world frame, m), dq (xyzw)] with p = p_prev + dp, q = q_prev + q_prev * dq
+        (dq is the body-frame increment minus the identity: small, so its own int8 scale is
+        fine-grained). "world": [dp, dq] added to [p_prev, q_prev]. The composition is
+        postprocess.compose_pose (torch) / compose_pose_np (host); forward_raw applies it to
+        the previous pose read back from the window. A "none" model has no increment.
+        """
         if self.residual_pose == "none":
-            return h
+            raise ValueError("residual_pose='none': the model outputs the absolute pose, not an increment")
+        xt = window.transpose(1, 2)
+        h = self._features(xt)
         if self.residual_pose == "world":
-            return h + torch.cat([self._previous(xt, "pos"), self._previous(xt, "quat")], dim=1)
-        p = self._previous(xt, "pos") + self.pos_out(h)
-        q_prev = self._previous(xt, "quat")
+            return h
         if self.rot_correction == "imu":
             correction = self.rot_out(self.rot_branch(nn.functional.conv1d(xt, self.imu_pick_weight)))
         else:
             correction = self.rot_out(h)
+        increment = correction
         if self.gyro_prior:
             increment = self._gyro_increment(xt) + correction
             if self.tilt_gain:
-                increment = increment + self._tilt_increment(xt, q_prev)
-            q = q_prev + self.quat_product(q_prev, increment)
-        else:
-            q = self.quat_product(q_prev, correction + self.identity_quat)
-        return torch.cat([p, q], dim=1)
+                increment = increment + self._tilt_increment(xt, self._previous(xt, "quat"))
+        return torch.cat([self.pos_out(h), increment], dim=1)
+
+    def previous_pose(self, window: torch.Tensor) -> torch.Tensor:
+        """(B, T, C) scaled window -> (B, 7) previous pose in physical units, read back as the graph does."""
+        xt = window.transpose(1, 2)
+        return torch.cat([self._previous(xt, "pos"), self._previous(xt, "quat")], dim=1)
+
+    def compose(self, prev_pose: torch.Tensor, increment: torch.Tensor) -> torch.Tensor:
+        """(B, 7) previous absolute pose + (B, 7) forward_increment -> (B, 7) raw absolute pose."""
+        return compose_pose(prev_pose, increment, self.residual_pose, self.quat_product
+                            if self.residual_pose == "body" else None)
+
+    def compose_metadata(self) -> dict:
+        """What a consumer of the exported increment graph needs to compose the pose."""
+        return compose_metadata(self.residual_pose)
+
+    def _features(self, xt: torch.Tensor) -> torch.Tensor:
+        x = self.embed(xt)
+        if self.pos is not None:
+            x = x + self.pos
+        return self.head(self.pool(self.blocks(x)))
+
+    def forward_raw(self, window: torch.Tensor) -> torch.Tensor:
+        """(B, T, C) -> (B, 7) absolute pose with an unnormalized quaternion.
+
+        A residual model composes forward_increment (the deployed graph) with the previous
+        pose read back from the window; training and float rollouts use this.
+        """
+        if self.residual_pose == "none":
+            return self._features(window.transpose(1, 2))
+        return self.compose(self.previous_pose(window), self.forward_increment(window))
 
     def postprocess(self, raw: torch.Tensor) -> torch.Tensor:
         return normalize_pose(raw, self.eps)
