@@ -3,7 +3,8 @@
 Seed 000's MCU model (CSA transformer VIO), trained on synthetic trajectories, exported,
 quantized with a calibration set of training windows, run auto-regressively in int8 with
 the integer reference on held-out trajectories (ATE/ARE against float and IMU dead
-reckoning, via `edgevio evaluate`), compiled to C, built for the host and a Cortex-M55,
+reckoning, via `edgevio evaluate`; the graph outputs the pose increment and the host
+composes the absolute pose in float, as the ONNX metadata edgevio.output_kind says), compiled to C, built for the host and a Cortex-M55,
 and verified byte for byte on both (QEMU mps3-an547 when installed). Every stage is the
 real CLI command, printed before it runs.
 
@@ -140,6 +141,9 @@ def main(argv: list[str]) -> int:
     print("\n== edgevio demo summary ==")
     print(f"model {MODEL}: int8 output SQNR on calibration {q['output_sqnr_db'][out_name]:.1f} dB, "
           f"{q['quantized_nodes']}/{q['nodes']} nodes int8")
+    kind = meta.get("edgevio.output_kind", "pose")
+    print(f"graph output {out_name} ({kind}{', composed on the host in float' if compose else ''}): "
+          f"int8 scale {q['tensors'][out_name]['scale']:.3g} per LSB")
     print(f"held-out sequence {s0} ({held['shapes'][s0]}), unaligned, window ends:")
     for who in ("float", "int8", "dead_reckoning"):
         r = results[who]

@@ -307,3 +307,47 @@ def test_unknown_model_is_a_user_error_with_a_suggestion():
         zoo.get("seed000_csaa")
     with pytest.raises(UserError, match="does not accept"):
         zoo.get("seed000_csa", no_such_option=1)
+
+
+@pytest.mark.parametrize("mode", ["body", "world"])
+def test_forward_raw_is_the_increment_composed_with_the_previous_pose(mode):
+    """forward_raw (training, float rollouts) = compose(previous pose, forward_increment (the deployed graph))."""
+    from edgevio.zoo.postprocess import compose_pose, compose_pose_np
+
+    model = zoo.get("seed000_csa_mcu", residual_pose=mode).eval()
+    assert model.output_kind == "pose_increment" and model.deploy_output_names == ("pose_increment",)
+    torch.manual_seed(2)
+    for p in (model.rot_out if mode == "body" else model.head[-1]).parameters():
+        torch.nn.init.normal_(p, std=0.05)
+    mean, scale = torch.randn(17), torch.rand(17) + 0.5
+    model.set_input_scaler(mean, scale)
+    prev = torch.cat([5 * torch.randn(4, 3), torch.nn.functional.normalize(torch.randn(4, 4), dim=1)], 1)
+    x = torch.randn(4, 50, 17)
+    x[:, :, -7:] = prev[:, None]
+    xs = (x - mean) / scale
+    with torch.no_grad():
+        raw, inc = model.forward_raw(xs), model.forward_increment(xs)
+        assert torch.allclose(model.previous_pose(xs), prev, atol=1e-5)
+        assert torch.allclose(model.compose(prev, inc), raw, atol=1e-5)
+        assert torch.allclose(compose_pose(prev, inc, mode), raw, atol=1e-5)  # elementwise product, same value
+    assert np.allclose(compose_pose_np(prev.numpy(), inc.numpy(), mode), raw.numpy(), atol=1e-5)
+
+
+def test_host_composed_rollout_equals_the_in_model_one():
+    from edgevio.data.windows import StandardScaler, seed000_dataset
+    from edgevio.train.evaluate import rollout
+
+    d = seed000_dataset(2, seed=4, duration_s=3.0)
+    model = zoo.get("seed000_csa_mcu").eval()
+    scaler = StandardScaler().fit(d["inputs"])
+    model.set_input_scaler(scaler.mean, scaler.scale)
+    args = (d["inputs"], d["sequence_ids"], scaler.mean, scaler.scale)
+    a, b = rollout(model, *args), rollout(model, *args, host_compose=True)
+    assert np.abs(a - b).max() < 1e-3
+
+
+def test_absolute_pose_model_has_no_increment():
+    model = zoo.get("seed000_csa")
+    assert model.output_kind == "pose" and model.deploy_output_names == ("pose",)
+    with pytest.raises(ValueError, match="absolute pose"):
+        model.forward_increment(torch.randn(1, 50, 17))
