@@ -31,15 +31,18 @@ def available() -> list[str]:
 
 
 def load(name: str) -> TargetProfile:
-    path = profile_dir() / f"{name}.toml"
+    """A shipped profile by name, or a profile file of the user's (a path ending in .toml)."""
+    path = Path(name) if name.endswith(".toml") else profile_dir() / f"{name}.toml"
     if not path.is_file():
-        raise UserError(f"unknown target {name!r} (known: {', '.join(available())}).")
+        if name.endswith(".toml"):
+            raise UserError(f"target profile file {name} does not exist.")
+        raise UserError(f"unknown target {name!r} (known: {', '.join(available())}, or a path to a .toml profile).")
     try:
         d = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise UserError(f"target profile {path} is not valid TOML ({exc}).") from None
     t = d.get("target", {})
     c = d.get("codegen", {})
-    return TargetProfile(name=t.get("name", name), rounding=t.get("rounding", "double"),
+    return TargetProfile(name=t.get("name", path.stem), rounding=t.get("rounding", "double"),
                          alignment=int(c.get("arena_alignment", 16)), board=c.get("board", ""),
                          memory=d.get("memory", {}), raw=d)

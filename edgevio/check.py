@@ -1,0 +1,265 @@
+"""`edgevio check`: where each integer step runs on a target, what memory the model needs
+there, and a first-order cost estimate.
+
+The target profile is the data (target_profiles/*.toml, DESIGN section 2):
+- `[[ops]]` entries name an integer step op, the unit it runs on ("npu" or "cpu"), and
+  constraints. A constraint is a boolean expression over the step's facts (step_facts) and
+  the sentence reported when it is false, with what then happens: `else = "cpu"` (the step
+  falls back to the CPU) or `else = "slow"` (it stays on the accelerator, decomposed). A
+  step op with no entry runs on the CPU ("not in the target's operator table").
+- `[cost]` gives clocks and throughputs: cycles = MACs / (macs_per_cycle * utilization)
+  + elements / elements_per_cycle + a fixed cost per step (epoch set-up) on the NPU;
+  MACs * cycles_per_mac + elements * cycles_per_element on the CPU. A first-order model,
+  calibrated on few data points (see the profiles): it ranks layers and tells NPU from CPU
+  time; it is not a cycle-accurate simulation. No [cost], no estimate.
+- `[memory.*]` and `[codegen]` regions: weights and the planned activation arena must fit.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from typing import Any
+
+from edgevio.codegen.targets import TargetProfile
+from edgevio.errors import UserError
+from edgevio.lower import arena
+from edgevio.lower.program import Program, Step
+
+UNITS = ("npu", "cpu")
+
+
+# ---- constraint expressions: comparisons and arithmetic over named facts, nothing else ----
+_ALLOWED = (ast.Expression, ast.BoolOp, ast.And, ast.Or, ast.UnaryOp, ast.Not, ast.USub, ast.Compare,
+            ast.Eq, ast.NotEq, ast.Lt, ast.LtE, ast.Gt, ast.GtE, ast.In, ast.NotIn, ast.Name, ast.Load,
+            ast.Constant, ast.Tuple, ast.List, ast.BinOp, ast.Add, ast.Sub, ast.Mult, ast.FloorDiv, ast.Mod)
+
+
+def compile_expr(expr: str, where: str):
+    """A checked, compiled constraint expression (UserError naming `where` if not allowed)."""
+    try:
+        tree = ast.parse(expr, mode="eval")
+    except SyntaxError:
+        raise UserError(f"{where}: constraint {expr!r} is not a valid expression.") from None
+    for node in ast.walk(tree):
+        if not isinstance(node, _ALLOWED):
+            raise UserError(f"{where}: constraint {expr!r} uses {type(node).__name__}, which constraints may not.")
+    return compile(tree, where, "eval")
+
+
+def evaluate(code, facts: dict[str, Any], where: str) -> bool:
+    try:
+        return bool(eval(code, {"__builtins__": {}}, facts))  # noqa: S307 - only the nodes allowed above
+    except NameError as exc:
+        raise UserError(f"{where}: constraint names an unknown fact ({exc}).") from None
+
+
+# ---- facts about one step -------------------------------------------------------------------
+def _macs(prog: Program, step: Step) -> int:
+    p = step.params
+    if step.op == "conv":
+        w = prog.consts[step.consts["weight"]]
+        co, ci_g, kh, kw = w.shape
+        _, _, ho, wo = p["y_shape4"]
+        return int(co * ho * wo * ci_g * kh * kw)
+    if step.op == "fc":
+        n, k = prog.consts[step.consts["weight"]].shape
+        rows = math.prod(prog.tensors[step.inputs[0]].shape[:-1])
+        return int(rows * n * k)
+    return 0
+
+
+def step_facts(prog: Program, step: Step) -> dict[str, Any]:
+    """What constraints may test. Shapes are per sample with batch 1 first."""
+    p = step.params
+    out = prog.tensors[step.outputs[0]]
+    ins = [prog.tensors[n] for n in step.inputs]
+    facts: dict[str, Any] = {
+        "op": step.op, "rank": max(len(t.shape) for t in ins + [out]), "batch": out.shape[0] if out.shape else 1,
+        "out_elements": out.size, "in_elements": sum(t.size for t in ins), "inputs": len(ins), "macs": _macs(prog, step),
+    }
+    if step.op in ("conv", "maxpool", "avgpool"):
+        _, c, h, w = p["x_shape4"]
+        _, co, ho, wo = p["y_shape4"]
+        if step.op == "conv":
+            kh, kw = prog.consts[step.consts["weight"]].shape[2:]
+        else:
+            kh, kw = p["kernel"]
+        facts.update(channels=c, height=h, width=w, out_channels=co, out_height=ho, out_width=wo,
+                     kernel_h=int(kh), kernel_w=int(kw), stride_h=p["strides"][0], stride_w=p["strides"][1],
+                     dilation_h=p.get("dilations", [1, 1])[0], dilation_w=p.get("dilations", [1, 1])[1],
+                     line_buffer=int(w) * int(c))
+    if step.op == "conv":
+        g = p["groups"]
+        facts.update(groups=g, depthwise=(g == facts["channels"] and g > 1), one_d=(facts["height"] == 1 and facts["kernel_h"] == 1))
+    if step.op == "fc":
+        n, k = prog.consts[step.consts["weight"]].shape
+        facts.update(in_features=int(k), out_features=int(n))
+    if step.op in ("add", "sub", "mul"):
+        shapes = [tuple(t.shape) for t in ins]
+        facts.update(broadcast=sum(s != tuple(out.shape) for s in shapes), const_operand=any(t.kind == "const" for t in ins))
+    if step.op in ("concat", "softmax"):
+        facts.update(axis=p["axis"] % len(out.shape))
+    return facts
+
+
+# ---- the profile's operator table -----------------------------------------------------------
+class _Rule:
+    def __init__(self, entry: dict[str, Any], where: str):
+        self.op = entry.get("op")
+        if not isinstance(self.op, str):
+            raise UserError(f"{where}: an [[ops]] entry needs op = \"<integer step op>\".")
+        self.unit = entry.get("unit", "npu")
+        if self.unit not in UNITS:
+            raise UserError(f"{where}: op {self.op!r} has unit {self.unit!r}; expected one of {', '.join(UNITS)}.")
+        self.note = str(entry.get("note", ""))
+        self.constraints = []
+        for i, c in enumerate(entry.get("constraints", [])):
+            here = f"{where}: op {self.op!r} constraint {i + 1}"
+            if "require" not in c or "message" not in c:
+                raise UserError(f"{here} needs require = \"...\" and message = \"...\".")
+            effect = c.get("else", "cpu")
+            if effect not in ("cpu", "slow"):
+                raise UserError(f"{here}: else = {effect!r}; expected \"cpu\" or \"slow\".")
+            self.constraints.append((compile_expr(c["require"], here), c["require"], str(c["message"]), effect))
+
+
+def rules(profile: TargetProfile) -> dict[str, _Rule]:
+    where = f"target profile {profile.name}"
+    table = {}
+    for entry in profile.raw.get("ops", []):
+        rule = _Rule(entry, where)
+        table[rule.op] = rule
+    return table
+
+
+def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str) -> dict[str, Any]:
+    """The unit a step runs on and why: the reasons are the failed constraints' sentences."""
+    facts = step_facts(prog, step)
+    if not table:
+        return {"unit": default_unit, "reasons": [], "notes": [], "facts": facts}
+    rule = table.get(step.op)
+    if rule is None:
+        return {"unit": "cpu", "reasons": [f"{step.op} is not in the target's operator table"], "notes": [], "facts": facts}
+    unit, reasons, notes = rule.unit, [], []
+    if rule.unit == "cpu":  # the table puts it on the CPU: the note says why
+        reasons.append(rule.note or f"{step.op} runs on the CPU on this target")
+    elif rule.note:
+        notes.append(rule.note)
+    for code, expr, message, effect in rule.constraints:
+        if not evaluate(code, facts, f"op {step.op!r} constraint {expr!r}"):
+            sentence = message.format(**facts)
+            if effect == "cpu":
+                unit = "cpu"
+                reasons.append(sentence)
+            else:
+                notes.append(sentence)
+    return {"unit": unit, "reasons": reasons, "notes": notes, "facts": facts}
+
+
+# ---- cost -----------------------------------------------------------------------------------
+_COST_KEYS = ("cpu_hz", "cpu_cycles_per_mac", "cpu_cycles_per_element",
+              "npu_hz", "npu_macs_per_cycle", "npu_utilization", "npu_elements_per_cycle", "npu_cycles_per_step")
+_COST_DEFAULTS = dict(zip(_COST_KEYS, (800e6, 3.7, 98.0, 800e6, 288.0, 0.5, 16.0, 11000.0)))  # see stm32n6-npu.toml
+
+
+def cost_model(profile: TargetProfile) -> dict[str, float] | None:
+    """The profile's [cost] coefficients (unset ones from the defaults), or None without [cost]."""
+    if "cost" not in profile.raw:
+        return None
+    given = profile.raw["cost"]
+    unknown = sorted(set(given) - set(_COST_DEFAULTS))
+    if unknown:
+        raise UserError(f"target profile {profile.name}: unknown [cost] key {unknown[0]!r} "
+                        f"(known: {', '.join(sorted(_COST_DEFAULTS))}).")
+    model = {k: float(given.get(k, v)) for k, v in _COST_DEFAULTS.items()}
+    for k, v in model.items():
+        if not v > 0:
+            raise UserError(f"target profile {profile.name}: [cost] {k} = {v} must be positive.")
+    return model
+
+
+def step_cycles(unit: str, facts: dict[str, Any], cost: dict[str, float]) -> float:
+    if facts["op"] == "reshape":  # moves no data: its output aliases its input
+        return 0.0
+    elements = facts["out_elements"]
+    if unit == "npu":
+        return (facts["macs"] / (cost["npu_macs_per_cycle"] * cost["npu_utilization"])
+                + elements / cost["npu_elements_per_cycle"] + cost["npu_cycles_per_step"])
+    return facts["macs"] * cost["cpu_cycles_per_mac"] + elements * cost["cpu_cycles_per_element"]
+
+
+# ---- the whole check ------------------------------------------------------------------------
+def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
+    """The report: per step placement, reasons and cost; memory against the regions; totals."""
+    table = rules(profile)
+    cost = cost_model(profile)
+    default_unit = "cpu"
+    steps, seconds = [], {"npu": 0.0, "cpu": 0.0}
+    for step in prog.steps:
+        pl = place(prog, step, table, default_unit)
+        entry = {"step": step.name, "op": step.op, "source": step.source, "unit": pl["unit"],
+                 "reasons": pl["reasons"], "notes": pl["notes"], "macs": pl["facts"]["macs"],
+                 "out_elements": pl["facts"]["out_elements"], "cycles": None, "us": None}
+        if cost is not None:
+            cycles = step_cycles(pl["unit"], pl["facts"], cost)
+            secs = cycles / cost[f"{pl['unit']}_hz"]
+            seconds[pl["unit"]] += secs
+            entry.update(cycles=round(cycles), us=round(secs * 1e6, 2))
+        steps.append(entry)
+    plan = arena.plan_arena(prog, profile.alignment)
+    memory = _memory(profile, arena.weights_bytes(prog), plan.size)
+    memory.update(arena_bytes=plan.size, liveness_lower_bound=plan.lower_bound, weights_bytes=arena.weights_bytes(prog),
+                  io_bytes=sum(arena.io_bytes(prog).values()))
+    macs = sum(s["macs"] for s in steps)
+    on_npu = [s for s in steps if s["unit"] == "npu"]
+    summary = {
+        "steps": len(steps), "npu_steps": len(on_npu), "cpu_steps": len(steps) - len(on_npu),
+        "macs": macs, "npu_mac_share": round(sum(s["macs"] for s in on_npu) / macs, 4) if macs else 0.0,
+        "estimated_us": round(1e6 * (seconds["npu"] + seconds["cpu"]), 1) if cost else None,
+        "estimated_npu_us": round(1e6 * seconds["npu"], 1) if cost else None,
+        "estimated_cpu_us": round(1e6 * seconds["cpu"], 1) if cost else None,
+        "fits": all(r["fits"] for r in memory["regions"].values()),
+    }
+    return {"target": profile.name, "rounding": prog.rounding, "cost_model": cost, "summary": summary,
+            "memory": memory, "steps": steps}
+
+
+def _memory(profile: TargetProfile, weights: int, arena_bytes: int) -> dict[str, Any]:
+    codegen = profile.raw.get("codegen", {})
+    regions = {}
+    for kind, need in (("weights", weights), ("arena", arena_bytes)):
+        region = codegen.get(f"{kind}_region")
+        if not region:
+            continue
+        if region not in profile.memory:
+            raise UserError(f"target profile {profile.name} names {kind}_region {region!r}, which is not one of its memory regions.")
+        cap = int(profile.memory[region].get("bytes", 0))
+        regions[kind] = {"region": region, "bytes": need, "capacity": cap, "fits": not cap or need <= cap,
+                         "use": round(need / cap, 4) if cap else None}
+    return {"regions": regions}
+
+
+def render(report: dict[str, Any], model: str) -> str:
+    """The human table: one line per step, then memory and totals."""
+    s, m = report["summary"], report["memory"]
+    lines = [f"{model} on {report['target']}: {s['npu_steps']}/{s['steps']} steps on the NPU, "
+             f"{s['npu_mac_share']:.1%} of {s['macs']:,} MACs",
+             f"{'step':24s} {'op':10s} {'unit':4s} {'MACs':>10s} {'est. us':>9s}  why / notes"]
+    for st in report["steps"]:
+        why = "; ".join(st["reasons"] + [f"(note) {n}" for n in st["notes"]])
+        name = st["step"] if len(st["step"]) <= 24 else "..." + st["step"][-21:]
+        us = f"{st['us']:>9.2f}" if st["us"] is not None else f"{'-':>9s}"
+        lines.append(f"{name:24s} {st['op']:10s} {st['unit']:4s} {st['macs']:>10,} {us}  {why}".rstrip())
+    if s["estimated_us"] is None:
+        lines.append("no latency estimate: the target profile has no [cost] section")
+    else:
+        lines.append(f"estimated latency {s['estimated_us']:.1f} us (NPU {s['estimated_npu_us']:.1f}, CPU {s['estimated_cpu_us']:.1f}; "
+                     "first-order cost model, see the profile's [cost])")
+    lines.append(f"weights {m['weights_bytes']:,} B ({m['weights_bytes'] / 1024:.2f} KiB), activation arena {m['arena_bytes']:,} B "
+                 f"({m['arena_bytes'] / 1024:.2f} KiB; liveness bound {m['liveness_lower_bound']:,} B), model I/O {m['io_bytes']:,} B")
+    for kind, r in m["regions"].items():
+        state = "fits" if r["fits"] else "DOES NOT FIT"
+        use = f", {r['use']:.1%}" if r["use"] is not None else ""
+        lines.append(f"  {kind}: {r['bytes']:,} B in {r['region']} ({r['capacity']:,} B{use}): {state}")
+    return "\n".join(lines)

@@ -1,0 +1,42 @@
+"""`edgevio check MODEL --target T`: operator placement, memory fit and cost on a target."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio import check as checker
+from edgevio.codegen import targets
+from edgevio.commands._common import emit_json, json_option
+from edgevio.commands.compile import load_program
+from edgevio.errors import CheckFailed
+
+
+def check_model(model: str, target: str = "stm32n6-npu", rounding: str | None = None) -> dict:
+    """Library form of the command; returns the report."""
+    profile = targets.load(target)
+    program = load_program(model, rounding or profile.rounding)
+    report = checker.check(program, profile)
+    report["model"] = str(model)
+    return report
+
+
+@click.command("check")
+@click.argument("model", type=click.Path())
+@click.option("--target", "target", default="stm32n6-npu", show_default=True,
+              help=f"Target profile ({', '.join(targets.available())}).")
+@click.option("--fail-on-cpu", is_flag=True, help="Exit 1 if any step falls back to the CPU (on an NPU target).")
+@json_option
+def command(model, target, fail_on_cpu, json_path):
+    """Where each step of MODEL.q.onnx (or an integer program directory) runs on TARGET, why,
+    the memory it needs there and a first-order latency estimate. Exit 1 if the weights or
+    the activation arena do not fit the target's regions (or, with --fail-on-cpu, if a step
+    falls back to the CPU)."""
+    report = check_model(model, target)
+    click.echo(checker.render(report, str(model)))
+    emit_json(json_path, report)
+    s = report["summary"]
+    if not s["fits"]:
+        raise CheckFailed(f"{model} does not fit {target}'s memory regions (see above).")
+    has_npu = any(e.get("unit") == "npu" for e in targets.load(target).raw.get("ops", []))
+    if fail_on_cpu and has_npu and s["cpu_steps"]:
+        raise CheckFailed(f"{s['cpu_steps']} of {s['steps']} steps fall back to the CPU on {target} (--fail-on-cpu).")
