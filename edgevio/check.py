@@ -21,6 +21,7 @@ import ast
 import math
 from typing import Any
 
+from edgevio.codegen import targets
 from edgevio.codegen.targets import TargetProfile
 from edgevio.errors import UserError
 from edgevio.lower import arena
@@ -208,7 +209,7 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
             entry.update(cycles=round(cycles), us=round(secs * 1e6, 2))
         steps.append(entry)
     plan = arena.plan_arena(prog, profile.alignment)
-    memory = _memory(profile, arena.weights_bytes(prog), plan.size)
+    memory = {"regions": targets.region_use(profile, arena.weights_bytes(prog), plan.size)}
     memory.update(arena_bytes=plan.size, liveness_lower_bound=plan.lower_bound, weights_bytes=arena.weights_bytes(prog),
                   io_bytes=sum(arena.io_bytes(prog).values()))
     macs = sum(s["macs"] for s in steps)
@@ -223,21 +224,6 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
     }
     return {"target": profile.name, "rounding": prog.rounding, "cost_model": cost, "summary": summary,
             "memory": memory, "steps": steps}
-
-
-def _memory(profile: TargetProfile, weights: int, arena_bytes: int) -> dict[str, Any]:
-    codegen = profile.raw.get("codegen", {})
-    regions = {}
-    for kind, need in (("weights", weights), ("arena", arena_bytes)):
-        region = codegen.get(f"{kind}_region")
-        if not region:
-            continue
-        if region not in profile.memory:
-            raise UserError(f"target profile {profile.name} names {kind}_region {region!r}, which is not one of its memory regions.")
-        cap = int(profile.memory[region].get("bytes", 0))
-        regions[kind] = {"region": region, "bytes": need, "capacity": cap, "fits": not cap or need <= cap,
-                         "use": round(need / cap, 4) if cap else None}
-    return {"regions": regions}
 
 
 def render(report: dict[str, Any], model: str) -> str:

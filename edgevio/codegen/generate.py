@@ -18,7 +18,7 @@ import jinja2
 import numpy as np
 
 from edgevio import fileio
-from edgevio.codegen import emit, safety, vectors
+from edgevio.codegen import emit, safety, targets, vectors
 from edgevio.codegen.targets import TargetProfile
 from edgevio.lower import arena
 from edgevio.errors import UserError
@@ -49,19 +49,12 @@ def _env() -> jinja2.Environment:
 
 def check_regions(target: TargetProfile, weight_bytes: int, arena_bytes: int) -> dict[str, Any]:
     """Weights and arena against the target profile's regions; UserError if one cannot fit."""
-    codegen = target.raw.get("codegen", {})
-    out = {}
-    for kind, need in (("weights", weight_bytes), ("arena", arena_bytes)):
-        region = codegen.get(f"{kind}_region")
-        if not region:
-            continue
-        if region not in target.memory:
-            raise UserError(f"target profile {target.name} names {kind}_region {region!r}, which is not one of its memory regions.")
-        cap = int(target.memory[region].get("bytes", 0))
-        if cap and need > cap:
-            raise UserError(f"the model's {kind} need {need} bytes but target {target.name}'s {region} region holds {cap}.")
-        out[kind] = {"region": region, "bytes": need, "capacity": cap}
-    return out
+    regions = targets.region_use(target, weight_bytes, arena_bytes)
+    for kind, r in regions.items():
+        if not r["fits"]:
+            raise UserError(f"the model's {kind} need {r['bytes']} bytes but target {target.name}'s {r['region']} "
+                            f"region holds {r['capacity']}.")
+    return {kind: {k: r[k] for k in ("region", "bytes", "capacity")} for kind, r in regions.items()}
 
 
 def random_vectors(program: Program, n: int, seed: int) -> dict[str, np.ndarray]:

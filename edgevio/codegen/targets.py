@@ -46,3 +46,20 @@ def load(name: str) -> TargetProfile:
     return TargetProfile(name=t.get("name", path.stem), rounding=t.get("rounding", "double"),
                          alignment=int(c.get("arena_alignment", 16)), board=c.get("board", ""),
                          memory=d.get("memory", {}), raw=d)
+
+
+def region_use(target: TargetProfile, weight_bytes: int, arena_bytes: int) -> dict[str, dict[str, Any]]:
+    """Weights and arena against the regions the profile's [codegen] names for them:
+    per kind, the region, bytes needed, capacity (0 = unbounded), whether it fits, the share used."""
+    codegen = target.raw.get("codegen", {})
+    out = {}
+    for kind, need in (("weights", weight_bytes), ("arena", arena_bytes)):
+        region = codegen.get(f"{kind}_region")
+        if not region:
+            continue
+        if region not in target.memory:
+            raise UserError(f"target profile {target.name} names {kind}_region {region!r}, which is not one of its memory regions.")
+        cap = int(target.memory[region].get("bytes", 0))
+        out[kind] = {"region": region, "bytes": need, "capacity": cap, "fits": not cap or need <= cap,
+                     "use": round(need / cap, 4) if cap else None}
+    return out
