@@ -2,6 +2,8 @@
 
 Each model class exposes `input_spec` (list of (name, shape) with batch 1), `output_names`
 and, for pose regressors whose normalization is host post-processing, `forward_raw`.
+Residual pose models also declare `output_kind = "pose_increment"`, `forward_increment`
+(the deployed graph), `deploy_output_names` and `compose` (the host's part).
 Sizes are computed on the meta device, so listing the zoo allocates no weights.
 """
 

@@ -16,7 +16,11 @@ paper's figures: 119,809 float weights including BatchNorm statistics = 468.0 Ki
 residual_pose (not in the paper; the MCU variant uses "body"): the network outputs a
 correction of the previous pose read back from its own input by constant convs, instead of
 the absolute pose: "world" adds it to [p, q]; "body" adds it to p and composes q_prev with a
-body-frame increment. Both keep the output absolute and the graph NPU-legal.
+body-frame increment. forward_raw (training, float rollouts) returns the absolute pose; the
+deployed graph (forward_increment, what `edgevio export` traces) outputs the increment only,
+and the host composes it with the previous pose in float (compose, postprocess.compose_pose_np;
+ONNX metadata edgevio.output_kind = pose_increment, edgevio.compose): an int8 absolute pose
+has an LSB of ~0.15 m and ~1 degree, more than one 50 ms step, and each update rounded away.
 
 gyro_prior, tilt_gain, rot_correction (not in the paper; the MCU variant's rotation, "body"
 mode only, the other modes ignore them). The body-frame increment starts from the physics instead of from the identity:
@@ -46,9 +50,9 @@ mode only, the other modes ignore them). The body-frame increment starts from th
     without / with the tilt term, "imu" 1.35 / 1.17; dead reckoning 1.34), while the "imu"
     branch only learns what the IMU and events predict.
 
-The output is q_prev + q_prev * d with d the increment minus the identity: the same value
-as q_prev * (identity + d), but the small increment keeps its own tensor (its own int8
-scale) apart from the unit w.
+The pose is q_prev + q_prev * d with d the increment minus the identity: the same value as
+q_prev * (identity + d), but the small d is the graph's output (with p's increment dp), its
+int8 scale sized by one step's motion, apart from the unit w.
 """
 
 from __future__ import annotations
