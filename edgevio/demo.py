@@ -1,7 +1,8 @@
 """`make demo`: the longest end-to-end chain edgevio has, on its embedded default.
 
 Seed 000's MCU model (CSA transformer VIO), trained on synthetic trajectories, exported,
-quantized with a calibration set of training windows, run auto-regressively in int8 with
+quantized with a calibration set of training windows, checked against the STM32N6's
+operator table and memory (`edgevio check`), run auto-regressively in int8 with
 the integer reference on held-out trajectories (ATE/ARE against float and IMU dead
 reckoning, via `edgevio evaluate`; the graph outputs the pose increment and the host
 composes the absolute pose in float, as the ONNX metadata edgevio.output_kind says), compiled to C, built for the host and a Cortex-M55,
@@ -79,6 +80,7 @@ def main(argv: list[str]) -> int:
 
     sh(edgevio("quantize", build / "model.onnx", "--calib", build / "calib.npz", "-o", build / "model.q.onnx",
                "--json", build / "quantize.json"), log)
+    sh(edgevio("check", build / "model.q.onnx", "--target", "stm32n6-npu", "--json", build / "check.json"), log)
     sh(edgevio("infer", build / "model.q.onnx", "--inputs", build / "heldout.npz", "-o", build / "y_ref.npz"), log)
     sh(edgevio("infer", build / "model.q.onnx", "--inputs", build / "heldout.npz", "-o", build / "y_ort.npz",
                "--engine", "ort"), log)
@@ -149,8 +151,12 @@ def main(argv: list[str]) -> int:
         r = results[who]
         print(f"  {who:15s} ATE {r['ate_rmse_m']:.3f} m   ARE {r['are_rmse_deg']:.2f} deg")
     if results["int8"]["are_rmse_deg"] > 5 * results["float"]["are_rmse_deg"] + 1.0:
-        print("  (the int8 rollout stalls: one LSB of the int8 absolute pose is larger than one 50 ms step;"
-              " README, 'Known problem')")
+        print("  (the int8 rollout is far from the float one: see quantize.json's per-layer SQNR)")
+    chk = json.loads((build / "check.json").read_text())
+    cs, cm = chk["summary"], chk["memory"]
+    print(f"on the STM32N6 (edgevio check): {cs['npu_steps']}/{cs['steps']} steps on the NPU, weights "
+          f"{cm['weights_bytes'] / 1024:.1f} KiB, activations {cm['arena_bytes'] / 1024:.1f} KiB, "
+          f"estimated {cs['estimated_us'] / 1000:.3f} ms")
     vh = json.loads((build / "verify_host.json").read_text())
     print(f"firmware vs reference: {json.dumps({k: vh[k] for k in vh if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (host)")
     if (build / "verify_qemu.json").exists():
