@@ -53,6 +53,8 @@ def evaluate(code, facts: dict[str, Any], where: str) -> bool:
         return bool(eval(code, {"__builtins__": {}}, facts))  # noqa: S307 - only the nodes allowed above
     except NameError as exc:
         raise UserError(f"{where}: constraint names an unknown fact ({exc}).") from None
+    except (TypeError, ZeroDivisionError, ValueError) as exc:
+        raise UserError(f"{where}: constraint cannot be evaluated on this step ({exc}).") from None
 
 
 # ---- facts about one step -------------------------------------------------------------------
@@ -130,6 +132,8 @@ def rules(profile: TargetProfile) -> dict[str, _Rule]:
     table = {}
     for entry in profile.raw.get("ops", []):
         rule = _Rule(entry, where)
+        if rule.op in table:
+            raise UserError(f"{where}: op {rule.op!r} has two [[ops]] entries.")
         table[rule.op] = rule
     return table
 
@@ -149,7 +153,10 @@ def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str)
         notes.append(rule.note)
     for code, expr, message, effect in rule.constraints:
         if not evaluate(code, facts, f"op {step.op!r} constraint {expr!r}"):
-            sentence = message.format(**facts)
+            try:
+                sentence = message.format(**facts)
+            except (KeyError, IndexError, ValueError) as exc:
+                raise UserError(f"op {step.op!r}: constraint message {message!r} names an unknown fact ({exc}).") from None
             if effect == "cpu":
                 unit = "cpu"
                 reasons.append(sentence)
@@ -173,7 +180,11 @@ def cost_model(profile: TargetProfile) -> dict[str, float] | None:
     if unknown:
         raise UserError(f"target profile {profile.name}: unknown [cost] key {unknown[0]!r} "
                         f"(known: {', '.join(sorted(_COST_DEFAULTS))}).")
-    model = {k: float(given.get(k, v)) for k, v in _COST_DEFAULTS.items()}
+    try:
+        model = {k: float(given.get(k, v)) for k, v in _COST_DEFAULTS.items()}
+    except (TypeError, ValueError):
+        bad = next(k for k in given if not isinstance(given[k], (int, float)))
+        raise UserError(f"target profile {profile.name}: [cost] {bad} = {given[bad]!r} is not a number.") from None
     for k, v in model.items():
         if not v > 0:
             raise UserError(f"target profile {profile.name}: [cost] {k} = {v} must be positive.")

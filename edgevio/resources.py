@@ -15,7 +15,9 @@ _PACKAGE = Path(__file__).resolve().parent
 
 def share_dir(name: str) -> Path:
     """The directory `name` ("firmware" or "target_profiles")."""
-    for candidate in (_PACKAGE.parent / name, _PACKAGE / "_share" / name):
+    # the wheel's copy first: beside an installed package is site-packages, where another
+    # distribution's directory of the same name could sit
+    for candidate in (_PACKAGE / "_share" / name, _PACKAGE.parent / name):
         if candidate.is_dir():
             return candidate
     raise UserError(f"edgevio's {name}/ directory is missing: neither {_PACKAGE.parent / name} (a checkout) "

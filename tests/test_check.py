@@ -66,6 +66,7 @@ def test_cpu_target_runs_everything_on_the_cpu_with_its_cost():
 
 def _profile(tmp_path, body: str) -> str:
     base = (targets.profile_dir() / "stm32n6-npu.toml").read_text()
+    base = base[:base.index("[[ops]]")]  # the regions, not the operator table: `body` gives that
     path = tmp_path / "mine.toml"
     path.write_text(base + body)
     return str(path)
@@ -111,3 +112,14 @@ def test_bad_inputs_exit_2(tmp_path):
     for args in (["check", str(f)], ["check", str(tmp_path / "missing.onnx")], ["check", str(f), "--target", "nope"]):
         res = CliRunner().invoke(main, args)
         assert res.exit_code == 2 and "Traceback" not in res.output, res.output
+
+
+@pytest.mark.parametrize("body,match", [
+    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h <= \'a\'", message = "x" }]\n', "cannot be evaluated"),
+    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h > 99", message = "{no_such}" }]\n', "unknown fact"),
+    ('\n[[ops]]\nop = "conv"\n[[ops]]\nop = "conv"\n', "two \\[\\[ops\\]\\] entries"),
+])
+def test_more_bad_profiles_are_one_sentence(tmp_path, body, match):
+    prog = testmodels.convnet(rounding="single")
+    with pytest.raises(UserError, match=match):
+        C.check(prog, targets.load(_profile(tmp_path, body)))

@@ -99,3 +99,24 @@ def test_large_runs_go_block_by_block_with_the_same_values(monkeypatch):
     blocked = run_program(prog, x)
     assert max(calls) <= 5 and sum(calls) == 23
     assert all(np.array_equal(whole[k], blocked[k]) for k in whole)
+
+
+def test_changed_outputs_and_a_replaced_constant_at_a_reused_address_rebuild():
+    import copy
+    import pickle
+
+    prog = testmodels.mlp(rounding="single")
+    x = _inputs(prog)
+    run_program(prog, x)
+    prog.outputs = prog.outputs + ["h0"]  # a former intermediate is now an output: not freed
+    assert set(run_program(prog, x)) == set(prog.outputs)
+    # a replaced weight whose new array may sit at the freed one's address
+    key = prog.steps[0].consts["weight"]
+    new = np.array(prog.consts[key][::-1])
+    del prog.consts[key]
+    prog.consts[key] = new
+    fresh = copy.copy(prog)
+    fresh.__dict__.pop("_refint_compiled", None)
+    want = run_program(fresh, x)
+    assert all(np.array_equal(run_program(prog, x)[k], want[k]) for k in want)
+    pickle.loads(pickle.dumps(prog))  # the cached plan is not pickled

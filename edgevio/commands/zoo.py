@@ -40,6 +40,9 @@ def command(name: str | None, json_path: str | None) -> None:
         for i in d["inputs"]:
             click.echo(f"  input  {i['name']}: {tuple(i['shape'])}")
         click.echo(f"  outputs: {', '.join(d['outputs'])}")
+        if d["deploy_outputs"] != d["outputs"]:
+            click.echo(f"  exported graph outputs: {', '.join(d['deploy_outputs'])} ({d['output_kind']}: the host composes "
+                       "the pose, see the ONNX metadata edgevio.compose)")
         click.echo(f"  kwargs: {d['kwargs']}")
         if d["paper"]:
             click.echo(f"  paper: {_paper_cell(d['paper'])} ({d['paper'].get('source', '')})")

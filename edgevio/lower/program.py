@@ -169,6 +169,10 @@ class Program:
     def tensor(self, name: str) -> Tensor:
         return self.tensors[name]
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Pickle the program, not the reference interpreter's compiled plan cached on it."""
+        return {k: v for k, v in self.__dict__.items() if k != "_refint_compiled"}
+
     def to_json(self) -> dict[str, Any]:
         return {
             "version": PROGRAM_VERSION,

@@ -90,10 +90,10 @@ def _step_kernel(prog: Program, step: Step):
 
 
 def _structure(prog: Program):
-    """Everything a compiled plan depends on, compared by value (and constants by identity:
-    compiling freezes them, so they cannot change in place)."""
-    return (prog.rounding, [(s.op, s.inputs, s.outputs, s.params, s.consts) for s in prog.steps],
-            {k: (t.shape, t.kind) for k, t in prog.tensors.items()}, {k: id(v) for k, v in prog.consts.items()})
+    """Everything a compiled plan depends on but the constant arrays, compared by value."""
+    return (prog.rounding, list(prog.inputs), list(prog.outputs),
+            [(s.op, s.inputs, s.outputs, s.params, s.consts) for s in prog.steps],
+            {k: (t.shape, t.kind) for k, t in prog.tensors.items()})
 
 
 class _Compiled:
@@ -103,6 +103,9 @@ class _Compiled:
         for arr in prog.consts.values():
             arr.flags.writeable = False  # prepared copies would go stale if an array changed
         self.structure = copy.deepcopy(_structure(prog))
+        # The constants by identity, held here so no new array can reuse a freed one's id;
+        # compiling freezes them, so they cannot change in place.
+        self.consts = dict(prog.consts)
         self.steps = [(_step_kernel(prog, s), s.inputs, s.outputs[0], prog.tensors[s.outputs[0]].shape)
                       for s in prog.steps]
         self.vectorizable = not any(_moves_batch(prog, s) for s in prog.steps)
@@ -122,7 +125,9 @@ def _compiled(prog: Program) -> _Compiled:
     plan = prog.__dict__.get("_refint_compiled")
     if plan is not None:
         try:
-            if plan.structure == _structure(prog):
+            same_consts = len(plan.consts) == len(prog.consts) and all(
+                prog.consts.get(k) is v for k, v in plan.consts.items())
+            if same_consts and plan.structure == _structure(prog):
                 return plan
         except ValueError:  # a parameter holding an array: compare fails, so rebuild
             pass

@@ -186,7 +186,7 @@ class _Requant:
         tiles = self.__dict__.setdefault("tiles", {})
         pair = tiles.get(shape)
         if pair is None:
-            if len(tiles) > 16:
+            if len(tiles) >= 4:  # a few batch sizes: each pair can take 2 MiB
                 tiles.clear()
             pair = tiles[shape] = (np.ascontiguousarray(np.broadcast_to(self.f, shape)),
                                    np.ascontiguousarray(np.broadcast_to(self.c, shape)))
@@ -274,7 +274,7 @@ def _gemm(weight, bias, multiplier, shift, p, rounding, groups, shape) -> _Gemm:
         (a.dtype.str, a.shape, a.tobytes()) for a in (weight, bias, multiplier, shift))
     plan = _GEMMS.get(key)
     if plan is None:
-        if len(_GEMMS) > 1024:
+        if len(_GEMMS) > 256:
             _GEMMS.clear()
         plan = _GEMMS[key] = _Gemm(weight, bias, multiplier, shift, p, rounding, groups, shape)
     return plan
@@ -482,7 +482,7 @@ def _fc_small(x, plan: _Gemm):
         by_shape = plan.small.by_shape = {}
     bufs = by_shape.get(x.shape)
     if bufs is None:
-        if len(by_shape) > 16:
+        if len(by_shape) >= 4:
             by_shape.clear()
         acc_shape = x.shape[:-1] + plan.wmat.shape[-1:]
         f, c = plan.requant._tiles(acc_shape)

@@ -112,6 +112,9 @@ def describe(name: str, **overrides: Any) -> dict[str, Any]:
         "kwargs": _jsonable(kw),
         "inputs": [{"name": n, "shape": list(s)} for n, s in model.input_spec],
         "outputs": list(model.output_names),
+        # what the exported graph outputs: the increment for models the host composes
+        "deploy_outputs": list(getattr(model, "deploy_output_names", model.output_names)),
+        "output_kind": getattr(model, "output_kind", "pose"),
         "deploy": e.deploy,
         "task": e.task,
         "paper": dict(e.paper),
