@@ -61,6 +61,16 @@ def _m55_sizes(build: Path) -> dict[str, int]:
     return sizes
 
 
+def _best_seconds(f, repeat: int) -> float:
+    f()
+    best = float("inf")
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        f()
+        best = min(best, time.perf_counter() - t0)
+    return best
+
+
 def run() -> list[Table]:
     from edgevio.commands.compile import compile_model
     from edgevio.lower.program import Program
@@ -87,13 +97,11 @@ def run() -> list[Table]:
             host_us = r.ticks / r.tick_hz / r.inferences * 1e6
             program = Program.load(build / "program")
             vecs = fileio.read_npz(build / "vectors.npz")
-            t0 = time.perf_counter()
-            run_program(program, vecs)
-            ref_batch_us = (time.perf_counter() - t0) / 100 * 1e6
-            t0 = time.perf_counter()
-            for i in range(10):
-                run_program(program, {k: v[i:i + 1] for k, v in vecs.items()})
-            ref_one_us = (time.perf_counter() - t0) / 10 * 1e6
+            # warm runs, best of several: the first run of a shape compiles the program and
+            # times BLAS variants once (see refint), a cost a long run never sees again
+            ref_batch_us = _best_seconds(lambda: run_program(program, vecs), 5) / 100 * 1e6
+            one = {k: v[:1] for k, v in vecs.items()}
+            ref_one_us = _best_seconds(lambda: run_program(program, one), 20) * 1e6
             insns = "-"
             if have_qemu:
                 q = verify_build(build, sim="qemu")

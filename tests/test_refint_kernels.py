@@ -409,3 +409,24 @@ def test_conv_product_orientations_match_naive(orientation):
         assert np.array_equal(K.conv(x, w, b, m, s, p, "single"), naive_conv(x, w, b, m, s, p, "single"))
     finally:
         plan.orientation = {}
+
+
+@pytest.mark.parametrize("y_zp,act", [(0, (-128, 127)), (-128, (-128, 127)), (-5, (0, 90))])
+@pytest.mark.parametrize("shift", [0, -1, -13, -21])
+def test_double_requant_mode_equals_integer_path_on_ties_and_extremes(y_zp, act, shift):
+    """The precomputed double-rounding mode (|acc + bias| < 2^21, no left shift) against
+    the int64 transcription, on SRDHM ties (M = 2^30: acc * M / 2^31 = acc / 2) and the edges."""
+    bound = (1 << 21) - 1
+    rng = np.random.default_rng(-shift + y_zp + 300)
+    ties = np.array([1, -1, 3, -3, 5, -5, (1 << 20) + 1, -(1 << 20) - 1])
+    edges = np.array([0, 2, -2, bound - 4000, -bound + 4000])
+    acc = np.concatenate([ties, edges, rng.integers(-bound + 4000, bound - 4000, size=300)])
+    m = np.array([1 << 30, (1 << 31) - 1, 1518500250], dtype=np.int32)
+    s = np.full(3, shift, dtype=np.int32)
+    bias = np.array([0, -4000, 3999], dtype=np.int64)
+    p = {"y_zp": y_zp, "act_min": act[0], "act_max": act[1]}
+    req = K._Requant(bias, m, s, p, "double", bound, (3,))
+    assert req.mode == "double"
+    got = req(np.repeat(acc[:, None], 3, axis=1).astype(np.float32))
+    want = np.clip(mbqm(acc[:, None] + bias, m.astype(np.int64), s.astype(np.int64), "double") + y_zp, *act)
+    assert np.array_equal(got.astype(np.int64), want)

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from edgevio.refint import blas
-from edgevio.refint.arith import float_path_ok, requant_float
+from edgevio.refint.arith import FLOAT_EXACT_BOUND, float_path_ok, requant_float
 from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
 
 
@@ -152,6 +152,15 @@ class _Requant:
         t = 31 - shift.astype(np.int64)
         t_max = int(t.max(initial=0))
         self.mode = "int"
+        bound_max = int(np.max(bound)) if np.size(bound) else 0
+        if rounding == "double" and int(shift.max(initial=0)) <= 0 and bound_max < FLOAT_EXACT_BOUND:
+            # arith.requant_float's double-rounding path with its constants computed once:
+            # exact for |acc + bias| < 2^21 and no left shift (see arith)
+            self.mode = "double"
+            self.bias = bias.astype(np.float64).reshape(shape)
+            self.c1 = (multiplier.astype(np.float64) * 2.0 ** -31).reshape(shape)
+            self.c2 = np.exp2(shift.astype(np.float64)).reshape(shape)
+            return
         if rounding != "single" or t_max > 52:
             self.bias = bias.astype(np.float64).reshape(shape)
             self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
@@ -197,6 +206,16 @@ class _Requant:
         if self.mode == "int":
             y = _rq(acc.astype(np.float64) + self.bias, self.multiplier, self.shift, self.rounding)
             y = _clamp8(y + self.y_zp, self.act_min, self.act_max)
+        elif self.mode == "double":
+            u = np.add(acc, self.bias, dtype=np.float64)
+            u *= self.c1
+            # SRDHM: half up at and above 0, half toward zero below; then RoundingDivideByPOT:
+            # half away from zero (the formulas of arith.requant_float)
+            r = np.where(u >= 0, np.floor(u + 0.5), -np.ceil(-u - 0.5))
+            r *= self.c2
+            r = np.where(r >= 0, np.floor(r + 0.5), np.ceil(r - 0.5))
+            r += self.y_zp
+            y = _clamp8(r, self.act_min, self.act_max)
         else:
             u = _scratch("requant", acc.shape, np.float64)
             f, c = self._tiles(acc.shape)
