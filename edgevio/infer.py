@@ -36,7 +36,8 @@ def run_onnxruntime(model_path, inputs: dict[str, np.ndarray], batch: int = 256)
     parts: dict[str, list] = {k: [] for k in names}
     for out in runner.run(inputs):
         for k in names:
-            parts[k].append(out[k])
+            # one whole sample at a time (an input without a leading batch of 1): stack
+            parts[k].append(out[k][None] if runner.whole else out[k])
     return {k: np.concatenate(v) for k, v in parts.items()}
 
 

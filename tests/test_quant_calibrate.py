@@ -75,3 +75,23 @@ def test_collect_uses_fine_bins_for_percentile_only():
         assert {len(s.hist) for s in stats.values()} == {bins}
         assert all(int(s.hist.sum()) == 300 * 8 for s in stats.values())
     assert all(s.hist is None for s in calibrate.collect(m, ["x", "y"], calib, "minmax").values())
+
+
+def test_an_input_without_a_leading_batch_of_1_is_one_whole_sample(tmp_path):
+    """A recurrent state shaped (layers, 1, H): each sample in the .npz is the whole tensor,
+    fed one at a time; a file holding it batch-sliced is refused in one sentence."""
+    from edgevio.errors import UserError
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3])
+    h = helper.make_tensor_value_info("h", TensorProto.FLOAT, [2, 1, 3])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [2, 1, 3])
+    graph = helper.make_graph([helper.make_node("Add", ["x", "h"], ["y"])], "g", [x, h], [y])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    rng = np.random.default_rng(0)
+    data = {"x": rng.standard_normal((5, 3)).astype(np.float32), "h": rng.standard_normal((5, 2, 1, 3)).astype(np.float32)}
+    assert calibrate.check_calibration(model, data, "c.npz") == 5
+    runner = calibrate.BatchRunner(model, ["y"], batch=64)
+    got = np.concatenate([b["y"][None] for b in runner.run(data)])
+    assert np.allclose(got, data["x"][:, None, None, :] + data["h"])
+    with pytest.raises(UserError, match=r"'h'.*per-sample shape \(1, 3\).*expects \(2, 1, 3\)"):
+        calibrate.check_calibration(model, {"x": data["x"], "h": data["h"][:, 0]}, "c.npz")

@@ -450,7 +450,7 @@ class _Lowering:
         kind, x = self.input_value(node.input[0], node)
         wk, w = self.input_value(node.input[1], node)
         if kind != "act" or wk != "const":
-            raise self.fail(node, "needs a quantized activation and a constant quantized weight (a Gemm of two runtime tensors runs on the CPU; see edgevio rewrite).")
+            raise self.fail(node, "needs a quantized activation and a constant quantized weight (a Gemm of two runtime tensors runs on the CPU of the STM32N6; replace it, e.g. by convolutional self-attention as seed000_csa does).")
         if alpha != 1.0 or (beta != 1.0 and len(node.input) > 2 and node.input[2]):
             raise self.fail(node, f"alpha={alpha}, beta={beta} are not supported (fold them into the weights).")
         if attr(node, "transB", 0):
@@ -463,7 +463,7 @@ class _Lowering:
         kind, x = self.input_value(node.input[0], node)
         wk, w = self.input_value(node.input[1], node)
         if kind != "act" or wk != "const" or w.data.ndim != 2:
-            raise self.fail(node, "MatMul between two runtime tensors (attention's QK^T or PV) has no integer lowering yet; it runs on the CPU on the STM32N6 (see edgevio rewrite).")
+            raise self.fail(node, "MatMul between two runtime tensors (attention's QK^T or PV) has no integer lowering yet; it runs on the CPU of the STM32N6 (replace it, e.g. by convolutional self-attention as seed000_csa does).")
         wt = QConst(np.ascontiguousarray(w.data.T), w.scale, w.zero_point, None if w.axis is None else 1 - w.axis)
         self._fc(node, x, wt, "", out_axis=0)
 

@@ -69,13 +69,24 @@ def batchable_model(model: onnx.ModelProto) -> onnx.ModelProto | None:
     return m
 
 
-def _session(model: onnx.ModelProto):
+def input_shape(vi: onnx.ValueInfoProto) -> tuple[int, ...]:
+    return tuple(d.dim_value for d in vi.type.tensor_type.shape.dim)
+
+
+def sample_shape(vi: onnx.ValueInfoProto) -> tuple[int, ...]:
+    """One sample of a model input in a samples-first .npz: the input without its leading
+    batch of 1, or the whole input when its first dimension is something else."""
+    shape = input_shape(vi)
+    return shape[1:] if shape[:1] == (1,) else shape
+
+
+def _session(model: onnx.ModelProto, quiet: bool = False):
     import onnxruntime as ort
 
     so = ort.SessionOptions()
     # Basic only: higher levels fuse QDQ into x86 int8 kernels that can saturate (u8s8).
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-    so.log_severity_level = 3
+    so.log_severity_level = 4 if quiet else 3  # quiet: a probe whose failure is expected
     so.intra_op_num_threads = 2
     return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
 
@@ -92,12 +103,15 @@ class BatchRunner:
                 m.graph.output.append(onnx.helper.make_tensor_value_info(name, onnx.TensorProto.FLOAT, None))
         self.outputs = outputs
         self.input_names = [vi.name for vi in graph_inputs(m)]
+        # inputs whose first dimension is not a batch of 1 (a recurrent state (layers, 1, H)):
+        # each sample is the whole tensor, fed one at a time
+        self.whole = {vi.name for vi in graph_inputs(m) if sample_shape(vi) == input_shape(vi)}
         self.batch = 1
         self.sess = _session(m)
         dyn = batchable_model(m)
-        if batch > 1 and dyn is not None:
+        if batch > 1 and dyn is not None and not self.whole:
             try:
-                sess = _session(dyn)
+                sess = _session(dyn, quiet=True)
                 probe = {vi.name: np.zeros([2] + [d.dim_value for d in vi.type.tensor_type.shape.dim[1:]], np.float32)
                          for vi in graph_inputs(m)}
                 got = sess.run(outputs, probe)
@@ -110,7 +124,8 @@ class BatchRunner:
         """Per batch: the inputs fed and the requested outputs, by name."""
         n = len(next(iter(data.values())))
         for start in range(0, n, self.batch):
-            feed = {k: np.ascontiguousarray(data[k][start:start + self.batch], dtype=np.float32) for k in self.input_names}
+            feed = {k: np.ascontiguousarray(data[k][start] if k in self.whole else data[k][start:start + self.batch],
+                                            dtype=np.float32) for k in self.input_names}
             yield {**feed, **dict(zip(self.outputs, self.sess.run(self.outputs, feed)))}
 
 
@@ -120,7 +135,7 @@ def check_calibration(model: onnx.ModelProto, calib: dict[str, np.ndarray], path
     for vi in graph_inputs(model):
         if vi.name not in calib:
             raise UserError(f"calibration file {path} has no array for model input {vi.name!r} (it has: {', '.join(sorted(calib)) or 'nothing'}).")
-        want = tuple(d.dim_value for d in vi.type.tensor_type.shape.dim[1:])
+        want = sample_shape(vi)
         arr = calib[vi.name]
         if arr.ndim == 0 or tuple(arr.shape[1:]) != want:
             raise UserError(f"calibration array {vi.name!r} in {path} has per-sample shape {tuple(arr.shape[1:])}, but the model input expects {want} (samples first).")

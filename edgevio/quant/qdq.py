@@ -63,14 +63,14 @@ def why_not_quantizable(node: onnx.NodeProto, consts: dict[str, np.ndarray], sha
         return None if consts[node.input[1]].ndim in (3, 4) else "only 1-D and 2-D convolutions are quantized"
     if op == "Gemm":
         if node.input[1] not in consts:
-            return "Gemm of two runtime tensors (runs in float on the CPU; see edgevio rewrite)"
+            return "Gemm of two runtime tensors (runs in float on the CPU; convolutional self-attention, as in seed000_csa, avoids it)"
         if attr(node, "transA", 0):
             return "Gemm with transA=1"
         return None
     if op == "MatMul":
         if node.input[1] in consts and consts[node.input[1]].ndim == 2:
             return None
-        return "MatMul between two runtime tensors (attention's QK^T or PV: runs in float on the CPU; see edgevio rewrite)"
+        return "MatMul between two runtime tensors (attention's QK^T or PV: runs in float on the CPU; convolutional self-attention, as in seed000_csa, avoids it)"
     if op in BINARY or op == "Concat":
         return None
     if op in ELEMENTWISE_UNARY or op in ("AveragePool", "GlobalAveragePool", "MaxPool", "GlobalMaxPool"):
