@@ -60,6 +60,8 @@ def evaluate(code, facts: dict[str, Any], where: str) -> bool:
 # ---- facts about one step -------------------------------------------------------------------
 def _macs(prog: Program, step: Step) -> int:
     p = step.params
+    if step.op == "cpu":  # a node edgevio could not lower (partial lowering): counted there
+        return int(p.get("macs", 0))
     if step.op == "conv":
         w = prog.consts[step.consts["weight"]]
         co, ci_g, kh, kw = w.shape
@@ -141,6 +143,8 @@ def rules(profile: TargetProfile) -> dict[str, _Rule]:
 def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str) -> dict[str, Any]:
     """The unit a step runs on and why: the reasons are the failed constraints' sentences."""
     facts = step_facts(prog, step)
+    if step.op == "cpu":
+        return {"unit": "cpu", "reasons": [f"{step.params['onnx_op']}: {step.params['reason']}"], "notes": [], "facts": facts}
     if not table:
         return {"unit": default_unit, "reasons": [], "notes": [], "facts": facts}
     rule = table.get(step.op)
@@ -220,8 +224,10 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
             entry.update(cycles=round(cycles), us=round(secs * 1e6, 2))
         steps.append(entry)
     plan = arena.plan_arena(prog, profile.alignment)
-    memory = {"regions": targets.region_use(profile, arena.weights_bytes(prog), plan.size)}
-    memory.update(arena_bytes=plan.size, liveness_lower_bound=plan.lower_bound, weights_bytes=arena.weights_bytes(prog),
+    unlowered = [s for s in prog.steps if s.op == "cpu"]
+    weights = arena.weights_bytes(prog) + sum(int(s.params.get("weight_bytes", 0)) for s in unlowered)
+    memory = {"regions": targets.region_use(profile, weights, plan.size)}
+    memory.update(arena_bytes=plan.size, liveness_lower_bound=plan.lower_bound, weights_bytes=weights,
                   io_bytes=sum(arena.io_bytes(prog).values()))
     macs = sum(s["macs"] for s in steps)
     on_npu = [s for s in steps if s["unit"] == "npu"]
@@ -232,6 +238,8 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
         "estimated_npu_us": round(1e6 * seconds["npu"], 1) if cost else None,
         "estimated_cpu_us": round(1e6 * seconds["cpu"], 1) if cost else None,
         "fits": all(r["fits"] for r in memory["regions"].values()),
+        # nodes edgevio has no integer lowering for: compile refuses the model until they go
+        "unlowered_steps": len(unlowered),
     }
     return {"target": profile.name, "rounding": prog.rounding, "cost_model": cost, "summary": summary,
             "memory": memory, "steps": steps}
@@ -248,6 +256,9 @@ def render(report: dict[str, Any], model: str) -> str:
         name = st["step"] if len(st["step"]) <= 24 else "..." + st["step"][-21:]
         us = f"{st['us']:>9.2f}" if st["us"] is not None else f"{'-':>9s}"
         lines.append(f"{name:24s} {st['op']:10s} {st['unit']:4s} {st['macs']:>10,} {us}  {why}".rstrip())
+    if s["unlowered_steps"]:
+        lines.append(f"{s['unlowered_steps']} step(s) have no integer lowering in edgevio (op 'cpu' above, in float on "
+                     "the CPU where ST's tools would put them): edgevio compile refuses the model until they are replaced")
     if s["estimated_us"] is None:
         lines.append("no latency estimate: the target profile has no [cost] section")
     else:

@@ -123,3 +123,44 @@ def test_more_bad_profiles_are_one_sentence(tmp_path, body, match):
     prog = testmodels.convnet(rounding="single")
     with pytest.raises(UserError, match=match):
         C.check(prog, targets.load(_profile(tmp_path, body)))
+
+
+def _attention_qdq(tmp_path):
+    """A float model with a MatMul of two runtime tensors (attention's QK^T), quantized."""
+    import numpy as np
+    import torch
+
+    from edgevio import fileio
+    from edgevio.quant.quantize import quantize
+
+    class Attn(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.q, self.k, self.out = torch.nn.Linear(8, 8), torch.nn.Linear(8, 8), torch.nn.Linear(6, 4)
+
+        def forward(self, x):  # (1, 6, 8)
+            return self.out(torch.relu(self.q(x) @ self.k(x).transpose(1, 2)))
+
+    torch.manual_seed(0)
+    f = tmp_path / "attn.onnx"
+    torch.onnx.export(Attn().eval(), (torch.zeros(1, 6, 8),), str(f), input_names=["x"], output_names=["y"],
+                      opset_version=17, dynamo=False)
+    c = tmp_path / "calib.npz"
+    fileio.write_npz(c, {"x": np.random.default_rng(0).standard_normal((32, 6, 8)).astype(np.float32)})
+    q = tmp_path / "attn.q.onnx"
+    quantize(f, c, q, sqnr=False)
+    return q
+
+
+def test_nodes_without_a_lowering_are_reported_on_the_cpu_and_compile_refuses(tmp_path):
+    q = _attention_qdq(tmp_path)
+    res = CliRunner().invoke(main, ["check", str(q), "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "r.json").read_text())
+    cpu = [s for s in rep["steps"] if s["op"] == "cpu"]
+    assert len(cpu) == 1 and cpu[0]["unit"] == "cpu" and "MatMul between two runtime tensors" in cpu[0]["reasons"][0]
+    assert cpu[0]["macs"] == 6 * 6 * 8  # (6 x 8) @ (8 x 6)
+    assert rep["summary"]["unlowered_steps"] == 1 and "compile refuses" in res.output
+    assert any(s["op"] == "fc" and s["unit"] == "npu" for s in rep["steps"])  # the rest still lowers
+    refused = CliRunner().invoke(main, ["compile", str(q), "-o", str(tmp_path / "b")])
+    assert refused.exit_code == 2 and "MatMul between two runtime tensors" in refused.output

@@ -14,7 +14,7 @@ from edgevio.errors import CheckFailed
 def check_model(model: str, target: str = "stm32n6-npu", rounding: str | None = None) -> dict:
     """Library form of the command; returns the report."""
     profile = targets.load(target)
-    program = load_program(model, rounding or profile.rounding)
+    program = load_program(model, rounding or profile.rounding, partial=True)
     report = checker.check(program, profile)
     report["model"] = str(model)
     return report

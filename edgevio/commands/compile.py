@@ -16,8 +16,9 @@ from edgevio.lower.program import Program
 QDQ_OPS = {"QuantizeLinear", "DequantizeLinear"}
 
 
-def load_program(model: str | Path, rounding: str) -> Program:
-    """A QDQ ONNX file (lowered here) or a saved integer program directory."""
+def load_program(model: str | Path, rounding: str, partial: bool = False) -> Program:
+    """A QDQ ONNX file (lowered here) or a saved integer program directory. partial: nodes
+    without a lowering become opaque "cpu" steps (check) instead of an error."""
     path = Path(model)
     if path.is_dir():
         return Program.load(path)
@@ -38,7 +39,7 @@ def load_program(model: str | Path, rounding: str) -> Program:
         from edgevio.lower.from_qdq import lower_qdq
     except ImportError:
         raise UserError("the QDQ lowering (edgevio.lower.from_qdq) is not available in this installation.") from None
-    return lower_qdq(proto, rounding=rounding)
+    return lower_qdq(proto, rounding=rounding, partial=partial)
 
 
 def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: int = generate.DEFAULT_VECTORS,

@@ -75,8 +75,9 @@ RESHAPE_OPS = {"Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Dropou
 
 
 class _Lowering:
-    def __init__(self, model: onnx.ModelProto, rounding: str, source: str):
+    def __init__(self, model: onnx.ModelProto, rounding: str, source: str, partial: bool = False):
         self.model = model
+        self.partial = partial  # nodes without a lowering become "cpu" steps (for check)
         self.rounding = rounding
         self.source = source
         self.inits = initializers(model)
@@ -274,20 +275,90 @@ class _Lowering:
             if op == "QuantizeLinear":
                 self._quantize_node(node)
                 continue
-            handler = getattr(self, f"op_{op}", None)
-            if handler is None:
-                if op in UNARY_FUNCS:
-                    handler = self.op_unary
-                elif op in RESHAPE_OPS:
-                    handler = self.op_reshape
-                else:
-                    raise self.fail(node, f"op {op} has no integer lowering in edgevio (supported: Conv, Gemm, MatMul with a constant operand, Add, Sub, Mul, Concat, pools, ReduceMean, Softmax, elementwise activations, Reshape/Flatten/Squeeze/Unsqueeze/Transpose/Pad/Slice/Split).")
-            handler(node)
+            n_steps = len(self.steps)
+            try:
+                self._handler(node)(node)
+            except UserError as exc:
+                if not self.partial:
+                    raise
+                del self.steps[n_steps:]  # what the handler emitted before it gave up
+                reason = str(exc).split(f"{node_label(node)}: ", 1)[-1].split(" (supported:")[0]
+                self._opaque(node, reason)
         self._outputs()
         self._fuse_clamps()
         self._prune()
         return Program(self.tensors, self.steps, self.inputs, self.outputs, self.consts, self.rounding,
                        self.float_inputs, self.float_outputs, {"source": self.source})
+
+    def _handler(self, node):
+        op = node.op_type
+        handler = getattr(self, f"op_{op}", None)
+        if handler is not None:
+            return handler
+        if op in UNARY_FUNCS:
+            return self.op_unary
+        if op in RESHAPE_OPS:
+            return self.op_reshape
+        raise self.fail(node, f"op {op} has no integer lowering in edgevio (supported: Conv, Gemm, MatMul with a constant operand, Add, Sub, Mul, Concat, pools, ReduceMean, Softmax, elementwise activations, Reshape/Flatten/Squeeze/Unsqueeze/Transpose/Pad/Slice/Split).")
+
+    def _opaque(self, node, reason: str) -> None:
+        """A node edgevio cannot lower, as a "cpu" step (partial lowering, for check): it reads
+        the int8 or float tensors it reads, writes its quantized (or float) outputs, and
+        records why, its MACs and its weight bytes. No back end executes such a step."""
+        inputs, weight_bytes = [], 0
+        for name in node.input:
+            if not name:
+                continue
+            prod = self.producer.get(name)
+            if name in self.inits or (prod is not None and prod.op_type == "DequantizeLinear" and prod.input[0] in self.inits):
+                weight_bytes += int(np.asarray(self.inits.get(name if name in self.inits else prod.input[0])).nbytes)
+                continue
+            if prod is not None and prod.op_type == "DequantizeLinear":
+                src = self.resolve(prod.input[0])
+                if src not in self.tensors:
+                    self.add_tensor(src, self.shapes.get(src, self.shapes.get(name, ())), 1.0, 0)
+                inputs.append(src)
+                continue
+            src = self.resolve(name)
+            if src not in self.tensors:  # a float tensor (another cpu step's, or a float input)
+                self.add_tensor(src, self.shapes.get(src, ()), 1.0, 0, dtype="float32")
+            inputs.append(src)
+        outputs = []
+        for out in node.output:
+            if not out:
+                continue
+            users = self.consumers.get(out, [])
+            qs = [u for u in users if u.op_type == "QuantizeLinear"]
+            shape = self.shapes.get(out, ())
+            if qs and len(qs) == len(users):
+                try:
+                    scale, zp = self.act_qparams(qs[0])
+                except UserError:
+                    scale, zp = 1.0, 0
+                name = self.add_tensor(qs[0].output[0], shape, scale, zp)
+                for q in qs[1:]:
+                    self.alias[q.output[0]] = name
+            else:
+                name = self.add_tensor(out, shape, 1.0, 0, dtype="float32")
+            outputs.append(name)
+        self.emit("cpu", node, inputs, outputs, {"onnx_op": node.op_type, "reason": reason,
+                                                 "macs": self._opaque_macs(node), "weight_bytes": weight_bytes})
+
+    def _opaque_macs(self, node) -> int:
+        """Multiply-accumulates of the common heavy ops, from static shapes (0 if unknown)."""
+        shp = lambda n: self.shapes.get(n) or (np.shape(self.inits[n]) if n in self.inits else None)  # noqa: E731
+        a, out = shp(node.input[0]) if node.input else None, shp(node.output[0])
+        op = node.op_type
+        if op in ("MatMul", "Gemm") and a and out:
+            k = a[-2] if op == "Gemm" and attr(node, "transA", 0) else a[-1]
+            return int(math.prod(out) * k)
+        if op == "Conv" and out and len(node.input) > 1 and shp(node.input[1]):
+            w = shp(node.input[1])
+            return int(math.prod(out) * math.prod(w[1:]))
+        if op in ("LSTM", "GRU") and a and len(node.input) > 2 and shp(node.input[1]) and shp(node.input[2]):
+            w, r = shp(node.input[1]), shp(node.input[2])
+            return int(a[0] * (math.prod(w) + math.prod(r)))  # seq_len x (W + R) per step
+        return 0
 
     def _inputs(self) -> None:
         for vi in graph_inputs(self.model):
@@ -835,12 +906,13 @@ class _Lowering:
         self.consts = {k: v for k, v in self.consts.items() if k in step_consts or (k in self.tensors and self.tensors[k].kind == "const")}
 
 
-def lower_qdq(model: str | Path | onnx.ModelProto, rounding: str = DEFAULT_ROUNDING) -> Program:
-    """QDQ ONNX model -> integer program. Raises UserError naming the node it cannot lower."""
+def lower_qdq(model: str | Path | onnx.ModelProto, rounding: str = DEFAULT_ROUNDING, partial: bool = False) -> Program:
+    """QDQ ONNX model -> integer program. Raises UserError naming the node it cannot lower,
+    or with partial=True (edgevio check) makes each such node an opaque "cpu" step."""
     if rounding not in ROUNDING_MODES:
         raise UserError(f"rounding mode {rounding!r} is not one of {', '.join(ROUNDING_MODES)}.")
     source = Path(model).name if not isinstance(model, onnx.ModelProto) else (model.graph.name or "model")
     proto = load_model(model, "quantized model")
     if not any(n.op_type == "QuantizeLinear" for n in proto.graph.node):
         raise UserError(f"{source} has no QuantizeLinear nodes: it is a float model; quantize it first (edgevio quantize).")
-    return _Lowering(proto, rounding, source).run()
+    return _Lowering(proto, rounding, source, partial).run()
