@@ -164,3 +164,34 @@ def test_nodes_without_a_lowering_are_reported_on_the_cpu_and_compile_refuses(tm
     assert any(s["op"] == "fc" and s["unit"] == "npu" for s in rep["steps"])  # the rest still lowers
     refused = CliRunner().invoke(main, ["compile", str(q), "-o", str(tmp_path / "b")])
     assert refused.exit_code == 2 and "MatMul between two runtime tensors" in refused.output
+
+
+ZOO_MODELS = ["seed000_csa_mcu", "seed000_softmax_mcu", "seed001_vsvio_mcu", "seed002_io", "seed002_vo", "seed003_mcu",
+              "seed004_io_lstm", "seed004_vo_resnet", "seed004_vio"]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("name", ZOO_MODELS)
+def test_every_small_zoo_model_quantizes_and_checks(tmp_path, name):
+    """Exported, quantized on a few random samples and checked, with no error: what cannot
+    be lowered (attention MatMul, LSTM, GRU, Gather) is a cpu step with its reason."""
+    import numpy as np
+    import onnx
+
+    from edgevio import fileio
+    from edgevio.export import export
+    from edgevio.quant.calibrate import sample_shape
+    from edgevio.quant.quantize import quantize
+
+    f = tmp_path / f"{name}.onnx"
+    export(name, f)
+    rng = np.random.default_rng(0)
+    calib = {i.name: rng.standard_normal((8,) + sample_shape(i)).astype(np.float32) for i in onnx.load(str(f)).graph.input}
+    fileio.write_npz(tmp_path / "c.npz", calib)
+    quantize(f, tmp_path / "c.npz", tmp_path / "q.onnx", sqnr=False)
+    res = CliRunner().invoke(main, ["check", str(tmp_path / "q.onnx"), "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 0, res.output
+    rep = json.loads((tmp_path / "r.json").read_text())
+    assert rep["summary"]["steps"] > 0 and rep["summary"]["macs"] > 0
+    for st in rep["steps"]:
+        assert st["unit"] in ("npu", "cpu") and (st["unit"] == "npu" or st["reasons"]), st
