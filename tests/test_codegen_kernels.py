@@ -161,3 +161,15 @@ def test_embedded_vectors_image_matches_reference(tmp_path):
     want = fileio.read_npz(tmp_path / "b/expected.npz")["out"].reshape(100, -1)
     got = np.array([np.frombuffer(run.outputs[v][0], np.int8) for v in range(100)])
     assert run.done == 100 and (got == want).all()
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("rounding", ["double", "single"])
+def test_helium_fc_bit_exact_on_odd_shapes_in_qemu(tmp_path, rounding):
+    """The Cortex-M55 build's fc runs on Helium (16 int8 lanes, predicated tail, four output
+    channels at a time): widths that are not multiples of 16 or 4, and 1, against the reference."""
+    prog = _save(testmodels.mlp(seed=7, rounding=rounding, widths=(17, 5, 33, 1, 16, 3)), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=3)
+    r = verify_build(tmp_path / "build", sim="qemu")
+    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]

@@ -1,12 +1,80 @@
 /* fc: y[r, n] = requant(bias[n] + sum_k (x[r, k] - x_zp) * w[n, k]), per-output-channel M/shift.
  * Four output channels share each loaded input value (fewer loads and loop overheads);
- * integer sums, so the grouping does not change the result. */
+ * integer sums, so the grouping does not change the result.
+ *
+ * With Helium (MVE, e.g. -mcpu=cortex-m55) the sums run 16 lanes at a time as
+ * sum x*w - x_zp * sum w (x - x_zp does not fit int8): the same integer, exactly, while no
+ * partial sum leaves int32, which holds for k <= 65536 (|x*w| <= 2^14 per term). */
 #include "edgevio_kernels.h"
+
+#if defined(__ARM_FEATURE_MVE) && (__ARM_FEATURE_MVE & 1)
+#include <arm_mve.h>
+#define EV_FC_MVE 1
+#define EV_FC_MVE_MAX_K 65536
+#endif
 
 static int8_t ev_fc_out(const ev_fc_params *p, int32_t acc, int32_t m, int32_t s)
 {
     return ev_clamp8(ev_requant(acc, m, s, p->rounding) + p->y_zp, p->act_min, p->act_max);
 }
+
+#ifdef EV_FC_MVE
+/* Four dot products of x with w0..w3 and the four weight sums, 16 lanes per step; the
+ * tail is predicated (masked lanes load zeros and add nothing). */
+static void ev_fc_dot4_mve(const int8_t *x, const int8_t *w0, const int8_t *w1, const int8_t *w2,
+                           const int8_t *w3, int32_t k_len, int32_t dot[4], int32_t wsum[4])
+{
+    int32_t d0 = 0, d1 = 0, d2 = 0, d3 = 0, s0 = 0, s1 = 0, s2 = 0, s3 = 0;
+    int32_t k;
+    for (k = 0; k < k_len; k += 16) {
+        const mve_pred16_t pr = vctp8q((uint32_t)(k_len - k));
+        const int8x16_t vx = vldrbq_z_s8(x + k, pr);
+        const int8x16_t v0 = vldrbq_z_s8(w0 + k, pr), v1 = vldrbq_z_s8(w1 + k, pr);
+        const int8x16_t v2 = vldrbq_z_s8(w2 + k, pr), v3 = vldrbq_z_s8(w3 + k, pr);
+        d0 = vmladavaq_s8(d0, vx, v0);
+        d1 = vmladavaq_s8(d1, vx, v1);
+        d2 = vmladavaq_s8(d2, vx, v2);
+        d3 = vmladavaq_s8(d3, vx, v3);
+        s0 = vaddvaq_s8(s0, v0);
+        s1 = vaddvaq_s8(s1, v1);
+        s2 = vaddvaq_s8(s2, v2);
+        s3 = vaddvaq_s8(s3, v3);
+    }
+    dot[0] = d0;
+    dot[1] = d1;
+    dot[2] = d2;
+    dot[3] = d3;
+    wsum[0] = s0;
+    wsum[1] = s1;
+    wsum[2] = s2;
+    wsum[3] = s3;
+}
+
+static void ev_fc_mve(const ev_fc_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+                      const int32_t *mult, const int32_t *shift, int8_t *y)
+{
+    const int32_t k_len = p->k;
+    int32_t r, n, j, dot[4], wsum[4];
+    for (r = 0; r < p->rows; ++r) {
+        const int8_t *xr = x + r * k_len;
+        int8_t *yr = y + r * p->n;
+        for (n = 0; n < p->n; n += 4) {
+            /* past the last channel, re-read the last row: computed, never stored */
+            const int8_t *wl = w + (p->n - 1) * k_len;
+            const int8_t *wn[4];
+            for (j = 0; j < 4; ++j) {
+                wn[j] = n + j < p->n ? w + (n + j) * k_len : wl;
+            }
+            ev_fc_dot4_mve(xr, wn[0], wn[1], wn[2], wn[3], k_len, dot, wsum);
+            for (j = 0; j < 4 && n + j < p->n; ++j) {
+                /* int64: dot alone may pass int32 where the true sum (safety.py) does not */
+                const int32_t acc = (int32_t)((int64_t)(bias ? bias[n + j] : 0) + dot[j] - (int64_t)p->x_zp * wsum[j]);
+                yr[n + j] = ev_fc_out(p, acc, mult[n + j], shift[n + j]);
+            }
+        }
+    }
+}
+#endif
 
 void ev_fc(const ev_fc_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
            const int32_t *mult, const int32_t *shift, int8_t *y)
@@ -14,6 +82,12 @@ void ev_fc(const ev_fc_params *p, const int8_t *x, const int8_t *w, const int32_
     const int32_t k_len = p->k;
     const int32_t x_zp = p->x_zp;
     int32_t r, n, k;
+#ifdef EV_FC_MVE
+    if (k_len <= EV_FC_MVE_MAX_K) {
+        ev_fc_mve(p, x, w, bias, mult, shift, y);
+        return;
+    }
+#endif
     for (r = 0; r < p->rows; ++r) {
         const int8_t *xr = x + r * k_len;
         int8_t *yr = y + r * p->n;
