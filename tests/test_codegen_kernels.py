@@ -173,3 +173,25 @@ def test_helium_fc_bit_exact_on_odd_shapes_in_qemu(tmp_path, rounding):
     compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=3)
     r = verify_build(tmp_path / "build", sim="qemu")
     assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+def _pointwise_chain(rounding: str):
+    """1x1 convs with channel counts and plane sizes that are not multiples of 4."""
+    b = testmodels._B(11, rounding)
+    b.tensor("x", (1, 5, 3, 7))
+    prev = "x"
+    for i, co in enumerate((7, 1, 4, 6)):
+        b.tensor(f"c{i}", (1, co, 3, 7))
+        b.conv(f"pw{i}", prev, f"c{i}", co, 1, 1, 0, relu=(i == 1))
+        prev = f"c{i}"
+    return b.program(["x"], [prev])
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("rounding", ["double", "single"])
+def test_helium_pointwise_conv_bit_exact_in_qemu(tmp_path, rounding):
+    prog = _save(_pointwise_chain(rounding), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=5)
+    r = verify_build(tmp_path / "build", sim="qemu")
+    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]

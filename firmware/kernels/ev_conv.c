@@ -8,6 +8,11 @@
  * Pointwise convolutions, the most common layer, take a register-blocked path. */
 #include "edgevio_kernels.h"
 
+#if defined(__ARM_FEATURE_MVE) && (__ARM_FEATURE_MVE & 1)
+#include <arm_mve.h>
+#define EV_CONV_MVE 1
+#endif
+
 #define EV_CONV_TILE 64
 
 /* Output columns ow in [0, n_out) whose tap iw = ow*stride + off lands in [0, n_in). */
@@ -24,6 +29,7 @@ static int8_t ev_conv_out(const ev_conv_params *p, int32_t acc, int32_t m, int32
     return ev_clamp8(ev_requant(acc, m, s, p->rounding) + p->y_zp, p->act_min, p->act_max);
 }
 
+#ifndef EV_CONV_MVE
 /* Pointwise (1x1, stride 1, no padding, one group): per position, four output channels at a
  * time with accumulators in registers, input channels innermost. */
 static void ev_conv_1x1(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
@@ -66,6 +72,49 @@ static void ev_conv_1x1(const ev_conv_params *p, const int8_t *x, const int8_t *
         }
     }
 }
+#endif
+
+#ifdef EV_CONV_MVE
+/* ev_conv_1x1 on Helium: four output positions per int32x4 lane group (int8 loads widened
+ * to int32, x - x_zp exact), four output channels at a time; the same integer sums. The
+ * tail of positions is predicated; requantization stays scalar (edgevio_arith.h). */
+static void ev_conv_1x1_mve(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+                            const int32_t *mult, const int32_t *shift, int8_t *y)
+{
+    const int32_t hw = p->h_in * p->w_in;
+    const int32_t c_in = p->c_in;
+    int32_t co, q, ci, j, c;
+    for (co = 0; co < p->c_out; co += 4) {
+        const int32_t nc = p->c_out - co < 4 ? p->c_out - co : 4;
+        /* past the last channel, re-read the last one: computed, never stored */
+        const int8_t *w0 = w + co * c_in;
+        const int8_t *w1 = nc > 1 ? w0 + c_in : w0;
+        const int8_t *w2 = nc > 2 ? w0 + 2 * c_in : w0;
+        const int8_t *w3 = nc > 3 ? w0 + 3 * c_in : w0;
+        for (q = 0; q < hw; q += 4) {
+            const mve_pred16_t pr = vctp32q((uint32_t)(hw - q));
+            int32x4_t a[4];
+            int32_t lanes[4];
+            for (c = 0; c < 4; ++c) {
+                a[c] = vdupq_n_s32(bias && c < nc ? bias[co + c] : 0);
+            }
+            for (ci = 0; ci < c_in; ++ci) {
+                const int32x4_t xv = vsubq_n_s32(vldrbq_z_s32(x + ci * hw + q, pr), p->x_zp);
+                a[0] = vmlaq_n_s32(a[0], xv, w0[ci]);
+                a[1] = vmlaq_n_s32(a[1], xv, w1[ci]);
+                a[2] = vmlaq_n_s32(a[2], xv, w2[ci]);
+                a[3] = vmlaq_n_s32(a[3], xv, w3[ci]);
+            }
+            for (c = 0; c < nc; ++c) {
+                vst1q_s32(lanes, a[c]);
+                for (j = 0; j < 4 && q + j < hw; ++j) {
+                    y[(co + c) * hw + q + j] = ev_conv_out(p, lanes[j], mult[co + c], shift[co + c]);
+                }
+            }
+        }
+    }
+}
+#endif
 
 void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
              const int32_t *mult, const int32_t *shift, int8_t *y)
@@ -80,7 +129,11 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
     int32_t co, oh, t0, ci, ky, kx, j;
     if (p->kh == 1 && p->kw == 1 && p->stride_h == 1 && p->stride_w == 1 && p->pad_t == 0 && p->pad_l == 0 &&
         p->groups == 1 && p->h_out == p->h_in && p->w_out == p->w_in) {
+#ifdef EV_CONV_MVE
+        ev_conv_1x1_mve(p, x, w, bias, mult, shift, y);
+#else
         ev_conv_1x1(p, x, w, bias, mult, shift, y);
+#endif
         return;
     }
     for (co = 0; co < p->c_out; ++co) {
