@@ -195,3 +195,29 @@ def test_helium_pointwise_conv_bit_exact_in_qemu(tmp_path, rounding):
     compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=5)
     r = verify_build(tmp_path / "build", sim="qemu")
     assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+def _spatial_chain(rounding: str):
+    """k x k convs at stride 1 with padding and dilation (Helium column path), a depthwise
+    one and a stride-2 one (portable path), on planes whose widths are not multiples of 4."""
+    b = testmodels._B(13, rounding)
+    b.tensor("x", (1, 3, 6, 11))
+    b.tensor("a", (1, 5, 6, 11))
+    b.conv("k3", "x", "a", 5, 3, 1, 1)
+    b.tensor("d", (1, 5, 6, 11))
+    b.conv("dw", "a", "d", 5, 3, 1, 2, groups=5, dil=2)
+    b.tensor("e", (1, 6, 4, 9))
+    b.conv("k3v", "d", "e", 6, 3, 1, 0)
+    b.tensor("s", (1, 2, 2, 5))
+    b.conv("s2", "e", "s", 2, 3, 2, 1)
+    return b.program(["x"], ["s"])
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("rounding", ["double", "single"])
+def test_helium_spatial_conv_bit_exact_in_qemu(tmp_path, rounding):
+    prog = _save(_spatial_chain(rounding), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=6)
+    r = verify_build(tmp_path / "build", sim="qemu")
+    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]

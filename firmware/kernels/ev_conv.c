@@ -164,6 +164,16 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
                             if (wv == 0) {
                                 continue;
                             }
+#ifdef EV_CONV_MVE
+                            if (sw == 1) {  /* contiguous taps: four columns per int32x4 */
+                                for (j = lo; j < hi; j += 4) {
+                                    const mve_pred16_t pr = vctp32q((uint32_t)(hi - j));
+                                    const int32x4_t xv = vsubq_n_s32(vldrbq_z_s32(xg + base + j, pr), x_zp);
+                                    vstrwq_p_s32(acc + j, vmlaq_n_s32(vldrwq_z_s32(acc + j, pr), xv, wv), pr);
+                                }
+                                continue;
+                            }
+#endif
                             for (j = lo; j < hi; ++j) {
                                 acc[j] += ((int32_t)xg[base + j * sw] - x_zp) * wv;
                             }
