@@ -54,10 +54,14 @@ def triples(wide: bool):
     return x, m, s
 
 
-def expected_lines() -> list[str]:
+def expected_lines(mve: bool = False) -> list[str]:
+    """mve: the M55 build also prints mode 2, Helium double rounding on int32-saturated x."""
     lines = []
-    for mode, name in enumerate(arith.ROUNDING_MODES):
+    modes = list(enumerate(arith.ROUNDING_MODES)) + ([(2, "double")] if mve else [])
+    for mode, name in modes:
         x, m, s = triples(wide=(name == "double"))
+        if mode == 2:
+            x = np.clip(x, arith.INT32_MIN, arith.INT32_MAX)
         r = arith.multiply_by_quantized_multiplier(x, m, s, name)
         words = (r.astype(np.int64) & 0xFFFFFFFF).tolist()
         for b in range(0, N, BLOCK):
@@ -81,9 +85,9 @@ def test_generator_covers_extremes():
     assert (r == arith.INT32_MAX).any() and (r == arith.INT32_MIN).any()
 
 
-def _compare(out: str) -> None:
+def _compare(out: str, mve: bool = False) -> None:
     got = out.strip().splitlines()
-    want = expected_lines()
+    want = expected_lines(mve)
     bad = [(g, w) for g, w in zip(got, want) if g != w]
     assert len(got) == len(want), f"firmware printed {len(got)} lines, expected {len(want)}"
     assert not bad, f"{len(bad)} blocks differ, first: firmware {bad[0][0]!r} vs reference {bad[0][1]!r}"
@@ -118,4 +122,4 @@ def test_arith_cortex_m55_qemu(tmp_path):
     elf = build_m55(tmp_path, [FW / "tests/arith_check.c"], "arith")
     res = qemu.run(elf, [str(N), str(BLOCK), str(SEED)], timeout=120)
     assert not res.timed_out and res.returncode == 0, res.stderr
-    _compare(res.stdout.decode())
+    _compare(res.stdout.decode(), mve=True)  # -mcpu=cortex-m55 has Helium: mode 2 too

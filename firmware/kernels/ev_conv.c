@@ -8,8 +8,8 @@
  * Pointwise convolutions, the most common layer, take a register-blocked path. */
 #include "edgevio_kernels.h"
 
-#if defined(__ARM_FEATURE_MVE) && (__ARM_FEATURE_MVE & 1)
-#include <arm_mve.h>
+#include "edgevio_mve.h"
+#ifdef EV_HAVE_MVE
 #define EV_CONV_MVE 1
 #endif
 
@@ -106,6 +106,12 @@ static void ev_conv_1x1_mve(const ev_conv_params *p, const int8_t *x, const int8
                 a[3] = vmlaq_n_s32(a[3], xv, w3[ci]);
             }
             for (c = 0; c < nc; ++c) {
+                if (p->rounding == EV_ROUND_DOUBLE) {
+                    const int32x4_t out = ev_out_double_mve(a[c], vdupq_n_s32(mult[co + c]), vdupq_n_s32(shift[co + c]),
+                                                            p->y_zp, p->act_min, p->act_max);
+                    vstrbq_p_s32(y + (co + c) * hw + q, out, pr);
+                    continue;
+                }
                 vst1q_s32(lanes, a[c]);
                 for (j = 0; j < 4 && q + j < hw; ++j) {
                     y[(co + c) * hw + q + j] = ev_conv_out(p, lanes[j], mult[co + c], shift[co + c]);
@@ -180,6 +186,17 @@ void ev_conv(const ev_conv_params *p, const int8_t *x, const int8_t *w, const in
                         }
                     }
                 }
+#ifdef EV_CONV_MVE
+                if (p->rounding == EV_ROUND_DOUBLE) {
+                    for (j = 0; j < tn; j += 4) {
+                        const mve_pred16_t pr = vctp32q((uint32_t)(tn - j));
+                        const int32x4_t out = ev_out_double_mve(vldrwq_z_s32(acc + j, pr), vdupq_n_s32(mult[co]),
+                                                                vdupq_n_s32(shift[co]), p->y_zp, p->act_min, p->act_max);
+                        vstrbq_p_s32(yc + oh * p->w_out + t0 + j, out, pr);
+                    }
+                    continue;
+                }
+#endif
                 for (j = 0; j < tn; ++j) {
                     yc[oh * p->w_out + t0 + j] = ev_conv_out(p, acc[j], mult[co], shift[co]);
                 }

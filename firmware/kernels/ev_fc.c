@@ -7,8 +7,8 @@
  * partial sum leaves int32, which holds for k <= 65536 (|x*w| <= 2^14 per term). */
 #include "edgevio_kernels.h"
 
-#if defined(__ARM_FEATURE_MVE) && (__ARM_FEATURE_MVE & 1)
-#include <arm_mve.h>
+#include "edgevio_mve.h"
+#ifdef EV_HAVE_MVE
 #define EV_FC_MVE 1
 #define EV_FC_MVE_MAX_K 65536
 #endif
@@ -54,7 +54,7 @@ static void ev_fc_mve(const ev_fc_params *p, const int8_t *x, const int8_t *w, c
                       const int32_t *mult, const int32_t *shift, int8_t *y)
 {
     const int32_t k_len = p->k;
-    int32_t r, n, j, dot[4], wsum[4];
+    int32_t r, n, j, dot[4], wsum[4], acc[4];
     for (r = 0; r < p->rows; ++r) {
         const int8_t *xr = x + r * k_len;
         int8_t *yr = y + r * p->n;
@@ -66,10 +66,19 @@ static void ev_fc_mve(const ev_fc_params *p, const int8_t *x, const int8_t *w, c
                 wn[j] = n + j < p->n ? w + (n + j) * k_len : wl;
             }
             ev_fc_dot4_mve(xr, wn[0], wn[1], wn[2], wn[3], k_len, dot, wsum);
-            for (j = 0; j < 4 && n + j < p->n; ++j) {
+            for (j = 0; j < 4; ++j) {
                 /* int64: dot alone may pass int32 where the true sum (safety.py) does not */
-                const int32_t acc = (int32_t)((int64_t)(bias ? bias[n + j] : 0) + dot[j] - (int64_t)p->x_zp * wsum[j]);
-                yr[n + j] = ev_fc_out(p, acc, mult[n + j], shift[n + j]);
+                acc[j] = (int32_t)((int64_t)(bias && n + j < p->n ? bias[n + j] : 0) + dot[j] - (int64_t)p->x_zp * wsum[j]);
+            }
+            if (p->rounding == EV_ROUND_DOUBLE) {
+                const mve_pred16_t pr = vctp32q((uint32_t)(p->n - n));
+                const int32x4_t out = ev_out_double_mve(vld1q_s32(acc), vldrwq_z_s32(mult + n, pr), vldrwq_z_s32(shift + n, pr),
+                                                        p->y_zp, p->act_min, p->act_max);
+                vstrbq_p_s32(yr + n, out, pr);
+                continue;
+            }
+            for (j = 0; j < 4 && n + j < p->n; ++j) {
+                yr[n + j] = ev_fc_out(p, acc[j], mult[n + j], shift[n + j]);
             }
         }
     }

@@ -7,6 +7,7 @@
 
 #include "board.h"
 #include "edgevio_arith.h"
+#include "edgevio_mve.h"
 
 static uint64_t splitmix(uint64_t k, uint64_t seed)
 {
@@ -78,6 +79,32 @@ int main(int argc, char **argv)
             }
         }
     }
+#ifdef EV_HAVE_MVE
+    /* mode 2: the Helium double rounding (edgevio_mve.h), four lanes at a time, on the
+     * "double" triples with x saturated to int32 (vector accumulators are int32) */
+    {
+        uint64_t h = 0xCBF29CE484222325ull;
+        long i;
+        int32_t xs[4], ms[4], ss[4], rs[4];
+        int j;
+        for (i = 0; i < n; i += 4) {
+            for (j = 0; j < 4; ++j) {
+                const uint64_t k = (uint64_t)(i + j) * 3u;
+                xs[j] = ev_sat32(gen_x(splitmix(k + 1u, seed), 1));
+                ms[j] = gen_m(splitmix(k + 2u, seed));
+                ss[j] = gen_s(splitmix(k + 3u, seed));
+            }
+            vst1q_s32(rs, ev_requant_double_mve(vld1q_s32(xs), vld1q_s32(ms), vld1q_s32(ss)));
+            for (j = 0; j < 4 && i + j < n; ++j) {
+                h = (h ^ (uint64_t)(uint32_t)rs[j]) * 0x100000001B3ull;
+                if ((i + j + 1) % block == 0 || i + j + 1 == n) {
+                    printf("H 2 %ld %08lx%08lx\n", (i + j) / block, (unsigned long)(h >> 32), (unsigned long)(h & 0xFFFFFFFFu));
+                    h = 0xCBF29CE484222325ull;
+                }
+            }
+        }
+    }
+#endif
     printf("DONE %ld\n", n);
     return 0;
 }

@@ -1,0 +1,40 @@
+/* Helium (MVE) forms of edgevio_arith.h's "double" rounding, for the vector kernel paths.
+ * Bit-exact with the scalar ev_requant_double on int32 inputs, as CMSIS-NN's MVE kernels
+ * are with its scalar ones:
+ * - sat32(x << s) for s > 0 is VQSHL (saturating shift left);
+ * - gemmlowp's SaturatingRoundingDoublingHighMul is VQRDMULH ((2ab + 2^31) >> 32 with
+ *   saturation: the same rounding of ab / 2^31 for either sign, see the scalar comment);
+ * - RoundingDivideByPOT(x, e) (half away from zero) is VRSHL by -e (half up) after adding
+ *   -1 to negative x when e > 0 (CMSIS-NN's arm_divide_by_power_of_two_mve).
+ * Single rounding needs 64-bit products per lane and stays scalar. */
+#ifndef EDGEVIO_MVE_H
+#define EDGEVIO_MVE_H
+
+#if defined(__ARM_FEATURE_MVE) && (__ARM_FEATURE_MVE & 1)
+#include <arm_mve.h>
+
+#include "edgevio_arith.h"
+
+#define EV_HAVE_MVE 1
+
+/* ev_requant_double per lane, multipliers and shifts per lane. */
+static inline int32x4_t ev_requant_double_mve(int32x4_t x, int32x4_t m, int32x4_t s)
+{
+    const int32x4_t zero = vdupq_n_s32(0);
+    const int32x4_t left = vmaxq_s32(s, zero);
+    const int32x4_t right = vminq_s32(s, zero); /* -e, e = max(-s, 0) */
+    const int32x4_t v = vqrdmulhq_s32(vqshlq_s32(x, left), m);
+    /* the sign bit of v & right is v's when e > 0 (right < 0), else 0: -1 for negative v */
+    const int32x4_t fixup = vshrq_n_s32(vandq_s32(v, right), 31);
+    return vrshlq_s32(vqaddq_s32(v, fixup), right);
+}
+
+/* clamp(requant(x) + y_zp, lo, hi) per lane, as the kernels' scalar ev_*_out helpers. */
+static inline int32x4_t ev_out_double_mve(int32x4_t x, int32x4_t m, int32x4_t s, int32_t y_zp, int32_t lo, int32_t hi)
+{
+    const int32x4_t y = vaddq_n_s32(ev_requant_double_mve(x, m, s), y_zp);
+    return vminq_s32(vmaxq_s32(y, vdupq_n_s32(lo)), vdupq_n_s32(hi));
+}
+#endif
+
+#endif /* EDGEVIO_MVE_H */
