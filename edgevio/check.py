@@ -172,7 +172,7 @@ def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str)
 # ---- cost -----------------------------------------------------------------------------------
 _COST_KEYS = ("cpu_hz", "cpu_cycles_per_mac", "cpu_cycles_per_element",
               "npu_hz", "npu_macs_per_cycle", "npu_utilization", "npu_elements_per_cycle", "npu_cycles_per_step")
-_COST_DEFAULTS = dict(zip(_COST_KEYS, (800e6, 0.57, 109.0, 800e6, 288.0, 0.5, 16.0, 11000.0)))  # see stm32n6-npu.toml
+_COST_DEFAULTS = dict(zip(_COST_KEYS, (800e6, 0.34, 93.0, 800e6, 288.0, 0.5, 16.0, 11000.0)))  # see stm32n6-npu.toml
 
 
 def cost_model(profile: TargetProfile) -> dict[str, float] | None:
