@@ -221,3 +221,16 @@ def test_helium_spatial_conv_bit_exact_in_qemu(tmp_path, rounding):
     compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=6)
     r = verify_build(tmp_path / "build", sim="qemu")
     assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("rounding", ["double", "single"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_allops_bit_exact_on_the_m55_in_qemu(tmp_path, rounding, seed):
+    """Every step op on the Cortex-M55 build, where add/sub/mul, fc and conv take their
+    Helium paths (contiguous and broadcast operands), against the reference."""
+    prog = _save(testmodels.allops(seed, rounding), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=100, seed=seed)
+    r = verify_build(tmp_path / "build", sim="qemu")
+    assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
