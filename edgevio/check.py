@@ -179,7 +179,8 @@ def cost_model(profile: TargetProfile) -> dict[str, float] | None:
     """The profile's [cost] coefficients (unset ones from the defaults), or None without [cost]."""
     if "cost" not in profile.raw:
         return None
-    given = profile.raw["cost"]
+    given = dict(profile.raw["cost"])
+    per_op = given.pop("cpu_ops", {})
     unknown = sorted(set(given) - set(_COST_DEFAULTS))
     if unknown:
         raise UserError(f"target profile {profile.name}: unknown [cost] key {unknown[0]!r} "
@@ -192,6 +193,15 @@ def cost_model(profile: TargetProfile) -> dict[str, float] | None:
     for k, v in model.items():
         if not v > 0:
             raise UserError(f"target profile {profile.name}: [cost] {k} = {v} must be positive.")
+    # per step op CPU coefficients ([cost.cpu_ops], fitted by bench/cost_fit.py), else the global pair
+    ops = {}
+    for op, c in per_op.items():
+        try:
+            ops[op] = (float(c.get("cycles_per_mac", 0.0)), float(c.get("cycles_per_element", 0.0)))
+        except (AttributeError, TypeError, ValueError):
+            raise UserError(f"target profile {profile.name}: [cost.cpu_ops] {op} must be "
+                            "{ cycles_per_mac = number, cycles_per_element = number }.") from None
+    model["cpu_ops"] = ops
     return model
 
 
@@ -202,7 +212,8 @@ def step_cycles(unit: str, facts: dict[str, Any], cost: dict[str, float]) -> flo
     if unit == "npu":
         return (facts["macs"] / (cost["npu_macs_per_cycle"] * cost["npu_utilization"])
                 + elements / cost["npu_elements_per_cycle"] + cost["npu_cycles_per_step"])
-    return facts["macs"] * cost["cpu_cycles_per_mac"] + elements * cost["cpu_cycles_per_element"]
+    per_mac, per_element = cost["cpu_ops"].get(facts["op"], (cost["cpu_cycles_per_mac"], cost["cpu_cycles_per_element"]))
+    return facts["macs"] * per_mac + elements * per_element
 
 
 # ---- the whole check ------------------------------------------------------------------------

@@ -58,8 +58,9 @@ def test_cpu_target_runs_everything_on_the_cpu_with_its_cost():
     rep = C.check(prog, targets.load("cortex-m55"))
     assert {s["unit"] for s in rep["steps"]} == {"cpu"}
     cost = C.cost_model(targets.load("cortex-m55"))
-    want = sum(s["macs"] * cost["cpu_cycles_per_mac"] + (s["out_elements"] * cost["cpu_cycles_per_element"]
-               if s["op"] != "reshape" else 0) for s in rep["steps"])
+    glob = (cost["cpu_cycles_per_mac"], cost["cpu_cycles_per_element"])
+    want = sum(s["macs"] * cost["cpu_ops"].get(s["op"], glob)[0] + s["out_elements"] * cost["cpu_ops"].get(s["op"], glob)[1]
+               for s in rep["steps"] if s["op"] != "reshape")
     assert sum(s["cycles"] for s in rep["steps"]) == pytest.approx(want, rel=1e-6, abs=len(rep["steps"]))
     assert C.check(prog, targets.load("host"))["summary"]["estimated_us"] is None  # host: no [cost]
 
