@@ -163,18 +163,6 @@ def test_embedded_vectors_image_matches_reference(tmp_path):
     assert run.done == 100 and (got == want).all()
 
 
-@pytest.mark.arm
-@pytest.mark.qemu
-@pytest.mark.parametrize("rounding", ["double", "single"])
-def test_helium_fc_bit_exact_on_odd_shapes_in_qemu(tmp_path, rounding):
-    """The Cortex-M55 build's fc runs on Helium (16 int8 lanes, predicated tail, four output
-    channels at a time): widths that are not multiples of 16 or 4, and 1, against the reference."""
-    prog = _save(testmodels.mlp(seed=7, rounding=rounding, widths=(17, 5, 33, 1, 16, 3)), tmp_path / "prog")
-    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=3)
-    r = verify_build(tmp_path / "build", sim="qemu")
-    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
-
-
 def _pointwise_chain(rounding: str):
     """1x1 convs with channel counts and plane sizes that are not multiples of 4."""
     b = testmodels._B(11, rounding)
@@ -185,16 +173,6 @@ def _pointwise_chain(rounding: str):
         b.conv(f"pw{i}", prev, f"c{i}", co, 1, 1, 0, relu=(i == 1))
         prev = f"c{i}"
     return b.program(["x"], [prev])
-
-
-@pytest.mark.arm
-@pytest.mark.qemu
-@pytest.mark.parametrize("rounding", ["double", "single"])
-def test_helium_pointwise_conv_bit_exact_in_qemu(tmp_path, rounding):
-    prog = _save(_pointwise_chain(rounding), tmp_path / "prog")
-    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=5)
-    r = verify_build(tmp_path / "build", sim="qemu")
-    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
 
 
 def _spatial_chain(rounding: str):
@@ -213,24 +191,24 @@ def _spatial_chain(rounding: str):
     return b.program(["x"], ["s"])
 
 
-@pytest.mark.arm
-@pytest.mark.qemu
-@pytest.mark.parametrize("rounding", ["double", "single"])
-def test_helium_spatial_conv_bit_exact_in_qemu(tmp_path, rounding):
-    prog = _save(_spatial_chain(rounding), tmp_path / "prog")
-    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=200, seed=6)
-    r = verify_build(tmp_path / "build", sim="qemu")
-    assert r["vectors"] == 200 and r["bytes_differing"] == 0, r["first_mismatch"]
+# Programs whose Cortex-M55 build takes the Helium paths (firmware/README.md): fc on widths
+# that are not multiples of 16 or 4 (and 1), pointwise convs on odd channel counts and
+# planes, k x k convs with padding and dilation beside a depthwise and a stride-2 one, and
+# every step op (add/sub/mul with contiguous and broadcast operands).
+M55_PROGRAMS = {
+    "fc_odd_widths": lambda r: testmodels.mlp(seed=7, rounding=r, widths=(17, 5, 33, 1, 16, 3)),
+    "pointwise": _pointwise_chain,
+    "spatial": _spatial_chain,
+    **{f"allops{k}": (lambda r, k=k: testmodels.allops(k, r)) for k in range(3)},
+}
 
 
 @pytest.mark.arm
 @pytest.mark.qemu
 @pytest.mark.parametrize("rounding", ["double", "single"])
-@pytest.mark.parametrize("seed", [0, 1, 2])
-def test_allops_bit_exact_on_the_m55_in_qemu(tmp_path, rounding, seed):
-    """Every step op on the Cortex-M55 build, where add/sub/mul, fc and conv take their
-    Helium paths (contiguous and broadcast operands), against the reference."""
-    prog = _save(testmodels.allops(seed, rounding), tmp_path / "prog")
-    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=100, seed=seed)
+@pytest.mark.parametrize("name", sorted(M55_PROGRAMS))
+def test_helium_paths_bit_exact_in_qemu(tmp_path, name, rounding):
+    prog = _save(M55_PROGRAMS[name](rounding), tmp_path / "prog")
+    compile_model(prog, "cortex-m55", tmp_path / "build", n_vectors=150, seed=3)
     r = verify_build(tmp_path / "build", sim="qemu")
-    assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
+    assert r["vectors"] == 150 and r["bytes_differing"] == 0, r["first_mismatch"]
