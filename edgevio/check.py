@@ -251,6 +251,7 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
         "fits": all(r["fits"] for r in memory["regions"].values()),
         # nodes edgevio has no integer lowering for: compile refuses the model until they go
         "unlowered_steps": len(unlowered),
+        "npu_target": any(r.unit == "npu" for r in table.values()),
     }
     return {"target": profile.name, "rounding": prog.rounding, "cost_model": cost, "summary": summary,
             "memory": memory, "steps": steps}

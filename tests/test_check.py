@@ -101,6 +101,9 @@ def test_fail_on_cpu_and_json(tmp_path):
     ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h <", message = "x" }]\n', "not a valid expression"),
     ('\n[[ops]]\nop = "conv"\nunit = "gpu"\n', "unit 'gpu'"),
     ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "no_such_fact > 1", message = "x" }]\n', "unknown fact"),
+    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h <= \'a\'", message = "x" }]\n', "cannot be evaluated"),
+    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h > 99", message = "{no_such}" }]\n', "unknown fact"),
+    ('\n[[ops]]\nop = "conv"\n[[ops]]\nop = "conv"\n', "two \\[\\[ops\\]\\] entries"),
 ])
 def test_bad_profile_constraints_are_one_sentence(tmp_path, body, match):
     prog = testmodels.convnet(rounding="single")
@@ -114,16 +117,6 @@ def test_bad_inputs_exit_2(tmp_path):
         res = CliRunner().invoke(main, args)
         assert res.exit_code == 2 and "Traceback" not in res.output, res.output
 
-
-@pytest.mark.parametrize("body,match", [
-    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h <= \'a\'", message = "x" }]\n', "cannot be evaluated"),
-    ('\n[[ops]]\nop = "conv"\nconstraints = [{ require = "kernel_h > 99", message = "{no_such}" }]\n', "unknown fact"),
-    ('\n[[ops]]\nop = "conv"\n[[ops]]\nop = "conv"\n', "two \\[\\[ops\\]\\] entries"),
-])
-def test_more_bad_profiles_are_one_sentence(tmp_path, body, match):
-    prog = testmodels.convnet(rounding="single")
-    with pytest.raises(UserError, match=match):
-        C.check(prog, targets.load(_profile(tmp_path, body)))
 
 
 def _attention_qdq(tmp_path):

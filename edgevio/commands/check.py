@@ -37,6 +37,5 @@ def command(model, target, fail_on_cpu, json_path):
     s = report["summary"]
     if not s["fits"]:
         raise CheckFailed(f"{model} does not fit {target}'s memory regions (see above).")
-    has_npu = any(e.get("unit") == "npu" for e in targets.load(target).raw.get("ops", []))
-    if fail_on_cpu and has_npu and s["cpu_steps"]:
+    if fail_on_cpu and s["npu_target"] and s["cpu_steps"]:
         raise CheckFailed(f"{s['cpu_steps']} of {s['steps']} steps fall back to the CPU on {target} (--fail-on-cpu).")

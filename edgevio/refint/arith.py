@@ -151,8 +151,12 @@ def requant_float(v: np.ndarray, multiplier, shift, rounding: str, left_shift: i
     if rounding == "single":
         # (x * M + 2^(30 - shift)) >> (31 - shift), with x = v * 2^left_shift
         return _round_half_up(v * (m * np.exp2((left_shift + s - 31).astype(np.float64))))
-    # double: SRDHM rounds ab / 2^31 half up for ab >= 0 and half toward zero below 0 ...
-    u = v * (m * np.exp2(float(left_shift - 31)))
+    return double_rounding_float(v * (m * np.exp2(float(left_shift - 31))), np.exp2((-np.maximum(-s, 0)).astype(np.float64)))
+
+
+def double_rounding_float(u: np.ndarray, pot) -> np.ndarray:
+    """The "double" rounding of u = v * M / 2^31 (float64, exact), then times pot = 2^-e:
+    SRDHM rounds u half up for u >= 0 and half toward zero below 0, then
+    RoundingDivideByPOT(., e) rounds half away from zero."""
     r = np.where(u >= 0, np.floor(u + 0.5), -np.ceil(-u - 0.5))
-    # ... then RoundingDivideByPOT(r, -shift) rounds half away from zero
-    return _round_half_away(r * np.exp2((-np.maximum(-s, 0)).astype(np.float64)))
+    return _round_half_away(r * pot)

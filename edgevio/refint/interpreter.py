@@ -206,10 +206,10 @@ def _pool() -> ThreadPoolExecutor:
         return _POOL
 
 
-def _run_batch(prog: Program, plan: _Compiled, inputs, names, start: int, stop: int) -> dict[str, np.ndarray]:
+def _run_batch(prog: Program, plan: _Compiled, inputs, names, free: bool, start: int, stop: int) -> dict[str, np.ndarray]:
     env = _const_env(prog)
     env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
-    _execute(prog, env, stop - start, plan, free=names is prog.outputs)
+    _execute(prog, env, stop - start, plan, free)
     return {k: env[k] for k in names}
 
 
@@ -232,11 +232,11 @@ def run_program(prog: Program, inputs: dict[str, np.ndarray], keep_all: bool = F
         # One BLAS thread per chunk (see blas); a single chunk may give a product them all
         with blas.one_thread(allow=_CPUS if len(chunks) == 1 else 1):
             if len(chunks) == 1:
-                return _run_batch(prog, plan, inputs, names, 0, n)
+                return _run_batch(prog, plan, inputs, names, not keep_all, 0, n)
             # numpy releases the GIL inside its kernels: sample chunks run in parallel threads,
             # the first one on this thread
-            futures = [_pool().submit(_run_batch, prog, plan, inputs, names, *c) for c in chunks[1:]]
-            parts = [_run_batch(prog, plan, inputs, names, *chunks[0])] + [f.result() for f in futures]
+            futures = [_pool().submit(_run_batch, prog, plan, inputs, names, not keep_all, *c) for c in chunks[1:]]
+            parts = [_run_batch(prog, plan, inputs, names, not keep_all, *chunks[0])] + [f.result() for f in futures]
         return {k: np.concatenate([p[k] for p in parts]) for k in names}
     per_sample: list[dict[str, np.ndarray]] = []
     for i in range(n):

@@ -15,7 +15,7 @@ import time
 import numpy as np
 
 from edgevio.refint import blas
-from edgevio.refint.arith import FLOAT_EXACT_BOUND, float_path_ok, requant_float
+from edgevio.refint.arith import FLOAT_EXACT_BOUND, double_rounding_float, float_path_ok, requant_float
 from edgevio.refint.arith import multiply_by_quantized_multiplier as requant
 
 
@@ -201,24 +201,21 @@ class _Requant:
                                    np.ascontiguousarray(np.broadcast_to(self.c, shape)))
         return pair
 
-    def __call__(self, acc: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-        """int8 result of acc, written into `out` (an int8 array of acc's shape) if given."""
+    def __call__(self, acc: np.ndarray, out: np.ndarray | None = None, u: np.ndarray | None = None,
+                 tiles: tuple | None = None) -> np.ndarray:
+        """int8 result of acc, written into `out` (an int8 array of acc's shape) if given.
+        u (a float64 temporary of acc's shape) and tiles (this shape's _tiles) may be passed
+        by a caller that keeps them: looking them up costs as much as a small layer's work."""
         if self.mode == "int":
             y = _rq(acc.astype(np.float64) + self.bias, self.multiplier, self.shift, self.rounding)
             y = _clamp8(y + self.y_zp, self.act_min, self.act_max)
         elif self.mode == "double":
             u = np.add(acc, self.bias, dtype=np.float64)
             u *= self.c1
-            # SRDHM: half up at and above 0, half toward zero below; then RoundingDivideByPOT:
-            # half away from zero (the formulas of arith.requant_float)
-            r = np.where(u >= 0, np.floor(u + 0.5), -np.ceil(-u - 0.5))
-            r *= self.c2
-            r = np.where(r >= 0, np.floor(r + 0.5), np.ceil(r - 0.5))
-            r += self.y_zp
-            y = _clamp8(r, self.act_min, self.act_max)
+            y = _clamp8(double_rounding_float(u, self.c2) + self.y_zp, self.act_min, self.act_max)
         else:
-            u = _scratch("requant", acc.shape, np.float64)
-            f, c = self._tiles(acc.shape)
+            u = _scratch("requant", acc.shape, np.float64) if u is None else u
+            f, c = self._tiles(acc.shape) if tiles is None else tiles
             np.multiply(acc, f, out=u)  # a float32 acc is widened exactly first
             np.add(u, c, out=u)
             if self.mode == "fused":
@@ -493,9 +490,9 @@ def _product_on(threads: int, a: np.ndarray, b: np.ndarray, out: np.ndarray) -> 
 
 
 def _fc_small(x, plan: _Gemm):
-    """fc_planned for a small output in the fused requantization mode, the same arithmetic
-    as _Requant.__call__ with its buffers and tiles found by one lookup: with tensors this
-    small, each kernel's Python bookkeeping costs as much as its arithmetic."""
+    """fc_planned for a small output in the fused requantization mode, its buffers and tiles
+    found by one lookup: with tensors this small, each kernel's Python bookkeeping costs as
+    much as its arithmetic."""
     by_shape = getattr(plan.small, "by_shape", None)
     if by_shape is None:
         by_shape = plan.small.by_shape = {}
@@ -508,16 +505,9 @@ def _fc_small(x, plan: _Gemm):
         bufs = by_shape[x.shape] = (np.empty(x.shape, plan.dtype), np.empty(acc_shape, plan.dtype),
                                     np.empty(acc_shape, np.float64), f, c)
     xf, acc, u, f, c = bufs
-    rq = plan.requant
     np.copyto(xf, x)
     _fc_product(plan, xf, acc)
-    np.multiply(acc, f, out=u)
-    np.add(u, c, out=u)
-    _clip(u, rq.act_min + 128, rq.act_max + 128, out=u)
-    y = np.empty(acc.shape, dtype=np.uint8)
-    np.copyto(y, u, casting="unsafe")
-    y ^= 0x80
-    return y.view(np.int8)
+    return plan.requant(acc, u=u, tiles=(f, c))
 
 
 # ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
