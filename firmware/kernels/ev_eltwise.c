@@ -1,6 +1,7 @@
 /* add/sub (TFLite int8 ADD: both operands rescaled to a common 2^left_shift grid) and mul,
  * with numpy broadcasting through per-operand strides (0 on broadcast axes). The innermost
- * axis runs as a plain strided loop; an odometer advances the outer axes once per row. */
+ * axis is one row call (strided scalar loop, or Helium lanes); an odometer advances the
+ * outer axes once per row. */
 #include "edgevio_kernels.h"
 #include "edgevio_mve.h"
 
@@ -14,9 +15,10 @@ static int32x4_t ev_lanes(const int8_t *row, int32_t stride, int32_t j, mve_pred
 /* ev_add_one on four lanes, "double" rounding: every value fits int32 as in the scalar
  * form ((x - zp) << left_shift < 2^31 by the generator's proof), and sa +- sb saturates
  * where the scalar form's int64 sum is saturated by its requantization. */
-static void ev_add_row_mve(const ev_add_params *p, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb,
+static void ev_add_row_mve(const void *pv, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb,
                            int8_t *y, int32_t n)
 {
+    const ev_add_params *p = (const ev_add_params *)pv;
     const int32x4_t ls = vdupq_n_s32(p->left_shift);
     const int32x4_t am = vdupq_n_s32(p->a_mult), as = vdupq_n_s32(p->a_shift);
     const int32x4_t bm = vdupq_n_s32(p->b_mult), bs = vdupq_n_s32(p->b_shift);
@@ -33,9 +35,10 @@ static void ev_add_row_mve(const ev_add_params *p, const int8_t *a, int32_t sa, 
     }
 }
 
-static void ev_mul_row_mve(const ev_mul_params *p, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb,
+static void ev_mul_row_mve(const void *pv, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb,
                            int8_t *y, int32_t n)
 {
+    const ev_mul_params *p = (const ev_mul_params *)pv;
     const int32x4_t ls = vdupq_n_s32(p->left_shift);
     const int32x4_t ym = vdupq_n_s32(p->y_mult), ys = vdupq_n_s32(p->y_shift);
     int32_t j;
@@ -62,60 +65,68 @@ static void ev_bcast_row(const ev_bcast *bc, int32_t row, int32_t *oa, int32_t *
     }
 }
 
-static int8_t ev_add_one(const ev_add_params *p, int32_t a, int32_t b)
+/* One row of y: n outputs from a and b read with element strides sa and sb. */
+typedef void (*ev_row_fn)(const void *p, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb, int8_t *y, int32_t n);
+
+/* Broadcasting driver shared by add/sub and mul: the innermost axis is one row call. The
+ * Helium row is taken where it applies ("double" rounding, strides 0 or 1). */
+static void ev_bcast_rows(const ev_bcast *bc, const void *p, const int8_t *a, const int8_t *b, int8_t *y,
+                          ev_row_fn scalar_row, ev_row_fn vector_row)
 {
-    const int32_t sa = ev_requant(EV_LSHIFT(a - p->a_zp, p->left_shift), p->a_mult, p->a_shift, p->rounding);
-    const int32_t sb = ev_requant(EV_LSHIFT(b - p->b_zp, p->left_shift), p->b_mult, p->b_shift, p->rounding);
-    const int64_t raw = p->subtract ? (int64_t)sa - sb : (int64_t)sa + sb;
-    return ev_clamp8(ev_requant(raw, p->y_mult, p->y_shift, p->rounding) + p->y_zp, p->act_min, p->act_max);
+    const int32_t inner = bc->rank > 0 ? bc->shape[bc->rank - 1] : 1;
+    const int32_t sa = bc->rank > 0 ? bc->a_strides[bc->rank - 1] : 0;
+    const int32_t sb = bc->rank > 0 ? bc->b_strides[bc->rank - 1] : 0;
+    const int32_t rows = bc->count / inner;
+    const ev_row_fn row_fn = vector_row && (sa == 0 || sa == 1) && (sb == 0 || sb == 1) ? vector_row : scalar_row;
+    int32_t row;
+    for (row = 0; row < rows; ++row) {
+        int32_t oa, ob;
+        ev_bcast_row(bc, row, &oa, &ob);
+        row_fn(p, a + oa, sa, b + ob, sb, y + row * inner, inner);
+    }
+}
+
+static void ev_add_row(const void *pv, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb, int8_t *y, int32_t n)
+{
+    const ev_add_params *p = (const ev_add_params *)pv;
+    int32_t j;
+    for (j = 0; j < n; ++j) {
+        const int32_t ra = ev_requant(EV_LSHIFT(a[j * sa] - p->a_zp, p->left_shift), p->a_mult, p->a_shift, p->rounding);
+        const int32_t rb = ev_requant(EV_LSHIFT(b[j * sb] - p->b_zp, p->left_shift), p->b_mult, p->b_shift, p->rounding);
+        const int64_t raw = p->subtract ? (int64_t)ra - rb : (int64_t)ra + rb;
+        y[j] = ev_clamp8(ev_requant(raw, p->y_mult, p->y_shift, p->rounding) + p->y_zp, p->act_min, p->act_max);
+    }
+}
+
+static void ev_mul_row(const void *pv, const int8_t *a, int32_t sa, const int8_t *b, int32_t sb, int8_t *y, int32_t n)
+{
+    const ev_mul_params *p = (const ev_mul_params *)pv;
+    int32_t j;
+    for (j = 0; j < n; ++j) {
+        const int32_t prod = ((int32_t)a[j * sa] - p->a_zp) * ((int32_t)b[j * sb] - p->b_zp);
+        y[j] = ev_clamp8(ev_requant(EV_LSHIFT(prod, p->left_shift), p->y_mult, p->y_shift, p->rounding) + p->y_zp,
+                         p->act_min, p->act_max);
+    }
 }
 
 void ev_add(const ev_add_params *p, const int8_t *a, const int8_t *b, int8_t *y)
 {
-    const ev_bcast *bc = &p->bc;
-    const int32_t inner = bc->rank > 0 ? bc->shape[bc->rank - 1] : 1;
-    const int32_t sa = bc->rank > 0 ? bc->a_strides[bc->rank - 1] : 0;
-    const int32_t sb = bc->rank > 0 ? bc->b_strides[bc->rank - 1] : 0;
-    const int32_t rows = bc->count / inner;
-    int32_t row, j;
-    for (row = 0; row < rows; ++row) {
-        int32_t oa, ob;
-        int8_t *yr = y + row * inner;
-        ev_bcast_row(bc, row, &oa, &ob);
+    ev_row_fn vector_row = 0;
 #ifdef EV_HAVE_MVE
-        if (p->rounding == EV_ROUND_DOUBLE && (sa == 0 || sa == 1) && (sb == 0 || sb == 1)) {
-            ev_add_row_mve(p, a + oa, sa, b + ob, sb, yr, inner);
-            continue;
-        }
-#endif
-        for (j = 0; j < inner; ++j) {
-            yr[j] = ev_add_one(p, a[oa + j * sa], b[ob + j * sb]);
-        }
+    if (p->rounding == EV_ROUND_DOUBLE) {
+        vector_row = ev_add_row_mve;
     }
+#endif
+    ev_bcast_rows(&p->bc, p, a, b, y, ev_add_row, vector_row);
 }
 
 void ev_mul(const ev_mul_params *p, const int8_t *a, const int8_t *b, int8_t *y)
 {
-    const ev_bcast *bc = &p->bc;
-    const int32_t inner = bc->rank > 0 ? bc->shape[bc->rank - 1] : 1;
-    const int32_t sa = bc->rank > 0 ? bc->a_strides[bc->rank - 1] : 0;
-    const int32_t sb = bc->rank > 0 ? bc->b_strides[bc->rank - 1] : 0;
-    const int32_t rows = bc->count / inner;
-    int32_t row, j;
-    for (row = 0; row < rows; ++row) {
-        int32_t oa, ob;
-        int8_t *yr = y + row * inner;
-        ev_bcast_row(bc, row, &oa, &ob);
+    ev_row_fn vector_row = 0;
 #ifdef EV_HAVE_MVE
-        if (p->rounding == EV_ROUND_DOUBLE && (sa == 0 || sa == 1) && (sb == 0 || sb == 1)) {
-            ev_mul_row_mve(p, a + oa, sa, b + ob, sb, yr, inner);
-            continue;
-        }
-#endif
-        for (j = 0; j < inner; ++j) {
-            const int32_t prod = ((int32_t)a[oa + j * sa] - p->a_zp) * ((int32_t)b[ob + j * sb] - p->b_zp);
-            yr[j] = ev_clamp8(ev_requant(EV_LSHIFT(prod, p->left_shift), p->y_mult, p->y_shift, p->rounding) + p->y_zp,
-                              p->act_min, p->act_max);
-        }
+    if (p->rounding == EV_ROUND_DOUBLE) {
+        vector_row = ev_mul_row_mve;
     }
+#endif
+    ev_bcast_rows(&p->bc, p, a, b, y, ev_mul_row, vector_row);
 }
