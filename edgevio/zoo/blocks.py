@@ -123,36 +123,6 @@ class ChannelAffine(nn.Module):
         return cls(scale, beta - bn.running_mean * scale)
 
 
-class QuaternionProduct(nn.Module):
-    """Hamilton product a * b of (B, 4) xyzw quaternions from NPU ops only.
-
-    Both operands are spread to the 16 pairwise slots by constant Gemms, multiplied
-    elementwise (a Mul of two runtime tensors of equal shape, no broadcasting) and summed
-    with the product's signs by a third constant Gemm.
-    """
-
-    # (output component, a index, b index, sign) for xyzw order
-    _TERMS = [(0, 3, 0, 1), (0, 0, 3, 1), (0, 1, 2, 1), (0, 2, 1, -1),
-              (1, 3, 1, 1), (1, 0, 2, -1), (1, 1, 3, 1), (1, 2, 0, 1),
-              (2, 3, 2, 1), (2, 0, 1, 1), (2, 1, 0, -1), (2, 2, 3, 1),
-              (3, 3, 3, 1), (3, 0, 0, -1), (3, 1, 1, -1), (3, 2, 2, -1)]
-
-    def __init__(self):
-        super().__init__()
-        spread_a, spread_b, combine = torch.zeros(16, 4), torch.zeros(16, 4), torch.zeros(4, 16)
-        for slot, (out, i, j, sign) in enumerate(self._TERMS):
-            spread_a[slot, i] = 1.0
-            spread_b[slot, j] = 1.0
-            combine[out, slot] = float(sign)
-        self.register_buffer("spread_a", spread_a)
-        self.register_buffer("spread_b", spread_b)
-        self.register_buffer("combine", combine)
-
-    def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
-        f = nn.functional.linear
-        return f(f(a, self.spread_a) * f(b, self.spread_b), self.combine)
-
-
 class BilinearForm(nn.Module):
     """out_k = sum over terms (k, i, j, c) of c * a_i * b_j for (B, n) vectors, from NPU ops only.
 
@@ -177,6 +147,24 @@ class BilinearForm(nn.Module):
     def forward(self, a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
         f = nn.functional.linear
         return f(f(a, self.spread_a) * f(b, self.spread_b), self.combine)
+
+
+class QuaternionProduct(BilinearForm):
+    """Hamilton product a * b of (B, 4) xyzw quaternions from NPU ops only.
+
+    Both operands are spread to the 16 pairwise slots by constant Gemms, multiplied
+    elementwise (a Mul of two runtime tensors of equal shape, no broadcasting) and summed
+    with the product's signs by a third constant Gemm.
+    """
+
+    # (output component, a index, b index, sign) for xyzw order
+    _TERMS = [(0, 3, 0, 1), (0, 0, 3, 1), (0, 1, 2, 1), (0, 2, 1, -1),
+              (1, 3, 1, 1), (1, 0, 2, -1), (1, 1, 3, 1), (1, 2, 0, 1),
+              (2, 3, 2, 1), (2, 0, 1, 1), (2, 1, 0, -1), (2, 2, 3, 1),
+              (3, 3, 3, 1), (3, 0, 0, -1), (3, 1, 1, -1), (3, 2, 2, -1)]
+
+    def __init__(self):
+        super().__init__(4, 4, 4, self._TERMS)
 
 
 # (output, i, j, coefficient) terms for BilinearForm:
