@@ -79,7 +79,7 @@ def test_fc_blas_thread_choice_never_changes_a_value():
     plan = K.fc_plan(w, b, m, s, p, "single")
     with blas.one_thread(allow=2):
         got = [K.fc_planned(x, plan) for _ in range(3)]  # the first call times both counts
-        inside = [lib.get_num_threads() for lib in blas._libs()]
+        inside = blas.threads()
     assert all(np.array_equal(g.astype(np.int64), want) for g in got)
     assert inside == [1] * len(inside)  # a product puts BLAS back to one thread
     assert blas.allowed() == 1

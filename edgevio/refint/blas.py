@@ -4,31 +4,68 @@ The interpreter runs BLAS on one thread by default: OpenBLAS's own threads are s
 slower on the skinny products of convolutions (measured), and fight the interpreter's sample
 chunk threads. A run on a single chunk may still let BLAS use every core for a product where
 that measured faster (small dense fc products): `allowed()` says how many it may use here.
-Uses the libraries' own get/set calls (~1 us) rather than threadpoolctl's limit(), which
-re-inspects the loaded libraries on every call (~25 us, as long as a small model's step).
+
+threadpoolctl finds the loaded BLAS libraries once; the counts are then read and set through
+the libraries' own C functions (ctypes, ~0.2 us a call). threadpoolctl's limit() re-inspects
+the libraries on every call (~25 us) and its controllers' get/set cost ~2 us each: a small
+model's whole step takes a few us.
 """
 
 from __future__ import annotations
 
-import contextlib
 import threading
 
+import numpy as np
 from threadpoolctl import ThreadpoolController
 
-_LIBS = None  # found on first use: inspecting the loaded libraries costs ~0.5 ms
+_LIBS = None  # [(get, set)] per library, found on first use (inspecting them costs ~0.5 ms)
 _STATE = threading.local()
+
+
+def _calls(controller):
+    """The library's (get, set) thread-count functions: its C symbols when threadpoolctl
+    knows them (OpenBLAS with pthreads), else the controller's own methods."""
+    symbol = getattr(controller, "_get_symbol", None)
+    if symbol is not None and getattr(controller, "threading_layer", None) == "pthreads":
+        get, put = symbol("openblas_get_num_threads"), symbol("openblas_set_num_threads")
+        if get is not None and put is not None:
+            return get, put
+    return controller.get_num_threads, controller.set_num_threads
+
+
+def _warm_up() -> None:
+    """One mid-sized product of each dtype on one thread. Measured on this machine's
+    OpenBLAS 0.3.31 (Haswell kernels): when a process's first products are small, later
+    small single-thread products of some shapes run up to 1.8x slower (256x64 @ 64x48 in
+    float32: 74 us against 41 us) for the rest of the process; a first 512x512 product
+    avoids that. Costs ~3 ms, once."""
+    for dtype in (np.float32, np.float64):
+        a = np.ones((512, 512), dtype)
+        np.matmul(a, a)
 
 
 def _libs():
     global _LIBS
     if _LIBS is None:
-        _LIBS = ThreadpoolController().select(user_api="blas").lib_controllers
+        libs = [_calls(c) for c in ThreadpoolController().select(user_api="blas").lib_controllers]
+        before = [get() for get, _ in libs]
+        for _, put in libs:
+            put(1)
+        _warm_up()
+        for (_, put), k in zip(libs, before):
+            put(k)
+        _LIBS = libs
     return _LIBS
 
 
+def threads() -> list[int]:
+    """Each library's current thread count."""
+    return [get() for get, _ in _libs()]
+
+
 def set_threads(k: int) -> None:
-    for lib in _libs():
-        lib.set_num_threads(k)
+    for _, put in _libs():
+        put(k)
 
 
 def allowed() -> int:
@@ -36,21 +73,29 @@ def allowed() -> int:
     return getattr(_STATE, "allowed", 1)
 
 
-@contextlib.contextmanager
-def one_thread(allow: int = 1):
+class one_thread:
     """BLAS on one thread for the block, then as before; products in it may raise the count
-    to `allow` (and must put it back to 1)."""
-    libs = _libs()
-    before = [lib.get_num_threads() for lib in libs]
-    previous_allow = allowed()
-    for lib, k in zip(libs, before):
-        if k != 1:
-            lib.set_num_threads(1)
-    _STATE.allowed = min(allow, max(before, default=1))
-    try:
-        yield
-    finally:
-        _STATE.allowed = previous_allow
-        for lib, k in zip(libs, before):
+    to `allow` (and must put it back to 1). A class, not a contextlib generator: this runs
+    once per interpreter call, and the generator machinery alone costs ~3 us."""
+
+    __slots__ = ("allow", "before", "previous_allow")
+
+    def __init__(self, allow: int = 1):
+        self.allow = allow
+
+    def __enter__(self):
+        libs = _libs()
+        self.before = before = [get() for get, _ in libs]
+        self.previous_allow = getattr(_STATE, "allowed", 1)
+        for (_, put), k in zip(libs, before):
             if k != 1:
-                lib.set_num_threads(k)
+                put(1)
+        _STATE.allowed = min(self.allow, max(before, default=1))
+        return self
+
+    def __exit__(self, *exc):
+        _STATE.allowed = self.previous_allow
+        for (_, put), k in zip(_LIBS, self.before):
+            if k != 1:
+                put(k)
+        return False

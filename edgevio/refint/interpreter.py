@@ -106,8 +106,12 @@ class _Compiled:
         # The constants by identity, held here so no new array can reuse a freed one's id;
         # compiling freezes them, so they cannot change in place.
         self.consts = dict(prog.consts)
-        self.steps = [(_step_kernel(prog, s), s.inputs, s.outputs[0], prog.tensors[s.outputs[0]].shape)
+        self.const_ids = _const_ids(prog)
+        # per step: kernel, input names, output name, per-sample output shape (batch axis dropped)
+        self.steps = [(_step_kernel(prog, s), tuple(s.inputs), s.outputs[0], tuple(prog.tensors[s.outputs[0]].shape[1:]))
                       for s in prog.steps]
+        self.shapes = [tuple(prog.tensors[s.outputs[0]].shape) for s in prog.steps]
+        self.const_env = _const_env(prog)
         self.vectorizable = not any(_moves_batch(prog, s) for s in prog.steps)
         self.per_sample = sum(math.prod(t.shape) for t in prog.tensors.values() if t.kind != "const")
         # Per step, the activations it reads for the last time: dropped after it unless every
@@ -120,14 +124,18 @@ class _Compiled:
                 self.dead_after[i].append(name)
 
 
+def _const_ids(prog: Program) -> tuple:
+    """The constants' names and identities: a plan holds its arrays, so no other array can
+    take one of their ids while it lives."""
+    return tuple(prog.consts), tuple(map(id, prog.consts.values()))
+
+
 def _compiled(prog: Program) -> _Compiled:
     """The program's cached _Compiled, rebuilt if the program changed since."""
     plan = prog.__dict__.get("_refint_compiled")
     if plan is not None:
         try:
-            same_consts = len(plan.consts) == len(prog.consts) and all(
-                prog.consts.get(k) is v for k, v in plan.consts.items())
-            if same_consts and plan.structure == _structure(prog):
+            if plan.const_ids == _const_ids(prog) and plan.structure == _structure(prog):
                 return plan
         except ValueError:  # a parameter holding an array: compare fails, so rebuild
             pass
@@ -140,9 +148,10 @@ def _execute(prog: Program, env: dict[str, np.ndarray], n: int | None, plan: _Co
     """Run every step; n is the batch size in vectorized mode, None in per-sample mode.
     free: drop each activation after its last reader (env keeps the outputs only)."""
     plan = plan or _compiled(prog)
-    for (run, inputs, output, shape), dead in zip(plan.steps, plan.dead_after):
+    for (run, inputs, output, rest), shape, dead in zip(plan.steps, plan.shapes, plan.dead_after):
         y = run([env[name] for name in inputs], n)
-        env[output] = np.ascontiguousarray(y.reshape(_runtime_shape(shape, n)), dtype=np.int8)
+        y = y.reshape(shape if n is None else (n,) + rest)
+        env[output] = y if y.dtype == np.int8 and y.flags.c_contiguous else np.ascontiguousarray(y, dtype=np.int8)
         if free:
             for name in dead:
                 del env[name]
@@ -207,8 +216,9 @@ def _pool() -> ThreadPoolExecutor:
 
 
 def _run_batch(prog: Program, plan: _Compiled, inputs, names, free: bool, start: int, stop: int) -> dict[str, np.ndarray]:
-    env = _const_env(prog)
-    env.update({k: np.asarray(inputs[k][start:stop]) for k in prog.inputs})
+    env = dict(plan.const_env)
+    for k in prog.inputs:
+        env[k] = np.asarray(inputs[k][start:stop])
     _execute(prog, env, stop - start, plan, free)
     return {k: env[k] for k in names}
 

@@ -270,7 +270,7 @@ class _Gemm:
         self.dtype = _gemm_dtype(weight)
         self.orientation: dict = {}  # product shape -> "normal" / "transposed", see _product
         self.small = threading.local()  # per-thread buffers of _fc_small
-        self.blas_threads: dict = {}  # (shape, budget) -> BLAS threads, see _fc_product
+        self.blas_threads: dict = {}  # (shape, budget) -> BLAS threads, see _fc_threads
         if groups is None:  # fc: x (rows, K) @ weight.T
             self.wmat = weight.astype(self.dtype).T
         else:  # conv: (G, Co/G, C/G * taps)
@@ -454,29 +454,6 @@ def fc_planned(x, plan: _Gemm):
 _FC_SMALL = 1 << 17  # output elements
 
 
-def _fc_product(plan: _Gemm, xf: np.ndarray, acc: np.ndarray) -> None:
-    """acc = xf @ plan.wmat, on the number of BLAS threads measured fastest for this shape.
-
-    A small dense product can run up to 2x faster on two BLAS threads where a conv's skinny
-    one runs several times slower (see blas): the first call for a shape and thread budget
-    times each count and remembers the winner. Every count gives the same exact values."""
-    budget = blas.allowed()
-    if budget == 1:
-        np.matmul(xf, plan.wmat, out=acc)
-        return
-    key = (xf.shape, budget)
-    best = plan.blas_threads.get(key)
-    if best is None:
-        times = {}
-        for k in (1, budget, 1, budget, 1, budget):
-            start = time.perf_counter()
-            _product_on(k, xf, plan.wmat, acc)
-            times[k] = min(times.get(k, np.inf), time.perf_counter() - start)
-        # more threads only for a clear gain: they cost a wake-up the timing may miss
-        best = plan.blas_threads[key] = budget if times[budget] < 0.8 * times[1] else 1
-    _product_on(best, xf, plan.wmat, acc)
-
-
 def _product_on(threads: int, a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
     """out = a @ b on `threads` BLAS threads, then back to one."""
     if threads == 1:
@@ -490,24 +467,60 @@ def _product_on(threads: int, a: np.ndarray, b: np.ndarray, out: np.ndarray) -> 
 
 
 def _fc_small(x, plan: _Gemm):
-    """fc_planned for a small output in the fused requantization mode, its buffers and tiles
-    found by one lookup: with tensors this small, each kernel's Python bookkeeping costs as
-    much as its arithmetic."""
+    """fc_planned for a small output in the fused requantization mode (see _Requant), with
+    every constant and per-thread buffer found by one lookup: with tensors this small, each
+    numpy call's Python bookkeeping costs as much as its arithmetic, so this path makes the
+    fewest calls (copy in, product, multiply, add, clip, truncating cast, sign flip)."""
     by_shape = getattr(plan.small, "by_shape", None)
     if by_shape is None:
         by_shape = plan.small.by_shape = {}
-    bufs = by_shape.get(x.shape)
+    budget = blas.allowed()
+    bufs = by_shape.get((x.shape, budget))
     if bufs is None:
         if len(by_shape) >= 4:
             by_shape.clear()
+        rq = plan.requant
         acc_shape = x.shape[:-1] + plan.wmat.shape[-1:]
-        f, c = plan.requant._tiles(acc_shape)
-        bufs = by_shape[x.shape] = (np.empty(x.shape, plan.dtype), np.empty(acc_shape, plan.dtype),
-                                    np.empty(acc_shape, np.float64), f, c)
-    xf, acc, u, f, c = bufs
+        f, c = rq._tiles(acc_shape)
+        xf, acc = np.empty(x.shape, plan.dtype), np.empty(acc_shape, plan.dtype)
+        np.copyto(xf, x)
+        threads = _fc_threads(plan, xf, acc, budget)
+        bufs = by_shape[(x.shape, budget)] = (xf, acc, np.empty(acc_shape, np.float64), f, c,
+                                              np.float64(rq.act_min + 128), np.float64(rq.act_max + 128), threads)
+    xf, acc, u, f, c, lo, hi, threads = bufs
     np.copyto(xf, x)
-    _fc_product(plan, xf, acc)
-    return plan.requant(acc, u=u, tiles=(f, c))
+    if threads == 1:
+        np.matmul(xf, plan.wmat, out=acc)
+    else:
+        _product_on(threads, xf, plan.wmat, acc)
+    np.multiply(acc, f, out=u)  # the float32 acc is widened exactly first
+    np.add(u, c, out=u)
+    _clip(u, lo, hi, out=u)
+    y = np.empty(acc.shape, np.uint8)
+    np.copyto(y, u, casting="unsafe")  # truncation = floor: u >= 0 after the clip
+    y ^= 0x80
+    return y.view(np.int8)
+
+
+def _fc_threads(plan: _Gemm, xf: np.ndarray, acc: np.ndarray, budget: int) -> int:
+    """The BLAS thread count measured fastest for xf @ plan.wmat, of 1 and `budget`.
+
+    A small dense product can run up to 2x faster on two BLAS threads where a conv's skinny
+    one runs several times slower (see blas): the first call for a shape and thread budget
+    times each count and remembers the winner. Every count gives the same exact values."""
+    if budget == 1:
+        return 1
+    key = (xf.shape, budget)
+    best = plan.blas_threads.get(key)
+    if best is None:
+        times = {}
+        for k in (1, budget, 1, budget, 1, budget):
+            start = time.perf_counter()
+            _product_on(k, xf, plan.wmat, acc)
+            times[k] = min(times.get(k, np.inf), time.perf_counter() - start)
+        # more threads only for a clear gain: they cost a wake-up the timing may miss
+        best = plan.blas_threads[key] = budget if times[budget] < 0.8 * times[1] else 1
+    return best
 
 
 # ---- elementwise ops on int8 operands as exact lookup tables -------------------------------
