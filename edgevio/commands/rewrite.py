@@ -1,0 +1,34 @@
+"""`edgevio rewrite MODEL.onnx -o OUT.onnx`: NPU-legalizing graph rewrites (float in, float out)."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+
+
+def _rule_names() -> str:
+    from edgevio.graph.rewrite import RULES
+
+    return ", ".join(RULES)
+
+
+@click.command("rewrite")
+@click.argument("model", type=click.Path())
+@click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="ONNX file to write.")
+@click.option("--rule", "rules", multiple=True,
+              help="Apply only this rule (repeatable; default: all). Rules: matmul-to-mul-conv, fold-transposes.")
+@click.option("--no-verify", is_flag=True, help="Skip the onnxruntime equivalence check.")
+@json_option
+def command(model, output, rules, no_verify, json_path):
+    """Rewrite MODEL.onnx (float) so that the Neural-ART NPU can run it, then check in
+    onnxruntime, on random inputs, that it computes the same outputs (exit 1 if they differ
+    by more than 1e-4 of the output's magnitude; nothing is written then). A MatMul of two
+    runtime tensors (attention) becomes a broadcast Mul and a grouped 1x1 Conv with a
+    constant ones kernel; transposes that cancel are removed. Every change, and every match
+    skipped with its reason, is reported."""
+    from edgevio.graph.rewrite import render, rewrite_file
+
+    report = rewrite_file(model, output, list(rules) or None, verify=not no_verify)
+    click.echo(render(report))
+    emit_json(json_path, report)

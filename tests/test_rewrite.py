@@ -1,0 +1,155 @@
+"""Graph rewrites: each rule computes the same function in onnxruntime, and the rewritten
+attention model quantizes and lowers to integer steps the NPU profile accepts."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+from onnx import TensorProto, helper, numpy_helper
+
+from edgevio.cli import cli as main
+from edgevio.errors import UserError
+from edgevio.graph.rewrite import dynamic_matmuls, equivalence, rewrite
+from edgevio.onnxutil import static_shapes
+
+
+def _matmul_model(a_shape, b_shape, const_b: bool = False, pre_transpose: bool = False) -> onnx.ModelProto:
+    """x (1, |A|) and y (1, |B|) reshaped to A and B, then MatMul(A, B) -> out."""
+    nodes, inits = [], []
+    na, nb = int(np.prod(a_shape)), int(np.prod(b_shape))
+    inputs = [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, na])]
+    inits.append(numpy_helper.from_array(np.array(a_shape, dtype=np.int64), "shape_a"))
+    nodes.append(helper.make_node("Reshape", ["x", "shape_a"], ["a"]))
+    a = "a"
+    if pre_transpose:  # A given as its last-two-axes transpose, as torch exports q^T
+        inits[-1] = numpy_helper.from_array(np.array(a_shape[:-2] + (a_shape[-1], a_shape[-2]), dtype=np.int64), "shape_a")
+        perm = list(range(len(a_shape) - 2)) + [len(a_shape) - 1, len(a_shape) - 2]
+        nodes.append(helper.make_node("Transpose", ["a"], ["a_t"], perm=perm))
+        a = "a_t"
+    if const_b:
+        w = np.random.default_rng(1).standard_normal(b_shape).astype(np.float32)
+        inits.append(numpy_helper.from_array(w, "b"))
+    else:
+        inputs.append(helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, nb]))
+        inits.append(numpy_helper.from_array(np.array(b_shape, dtype=np.int64), "shape_b"))
+        nodes.append(helper.make_node("Reshape", ["y", "shape_b"], ["b"]))
+    nodes.append(helper.make_node("MatMul", [a, "b"], ["out"], name="mm"))
+    graph = helper.make_graph(nodes, "g", inputs, [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)], inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    return onnx.shape_inference.infer_shapes(model)
+
+
+@pytest.mark.parametrize("a_shape,b_shape", [
+    ((5, 3), (3, 7)),              # rank 2, N > M: B is materialized
+    ((1, 9, 4), (1, 4, 6)),        # rank 3, N < M: A is materialized
+    ((1, 2, 6, 4), (1, 2, 4, 6)),  # multi-head Q K^T
+    ((1, 2, 4, 6), (1, 2, 6, 6)),  # multi-head P V
+    ((2, 3, 5), (2, 5, 4)),        # heads on the first axis
+    ((1, 5), (5, 4)),              # one row: nothing to materialize
+    ((4, 5), (5, 1)),              # one column
+])
+def test_matmul_becomes_mul_and_ones_conv_with_the_same_outputs(a_shape, b_shape):
+    model = _matmul_model(a_shape, b_shape)
+    new, changes = rewrite(model)
+    assert [c.applied for c in changes if c.rule == "matmul-to-mul-conv"] == [True]
+    assert dynamic_matmuls(new) == [] and dynamic_matmuls(model) == ["MatMul node 'mm'"]
+    ops = [n.op_type for n in new.graph.node]
+    assert "Mul" in ops and "Conv" in ops and "MatMul" not in ops
+    # the NPU broadcasts one operand only: at most one Mul input differs from its output
+    shapes = static_shapes(new)
+    for n in new.graph.node:
+        if n.op_type == "Mul":
+            out = shapes[n.output[0]]
+            assert sum(shapes[i] != out for i in n.input) <= 1
+    eq = equivalence(model, new)
+    assert eq["out"]["relative"] < 1e-5, eq
+    assert static_shapes(new)["out"] == static_shapes(model)["out"]
+
+
+def test_transpose_pairs_fold_and_cancel():
+    model = _matmul_model((1, 2, 6, 4), (1, 2, 4, 6), pre_transpose=True)
+    new, changes = rewrite(model)
+    folds = [c for c in changes if c.rule == "fold-transposes"]
+    assert len(folds) == 1 and "cancel" in folds[0].detail
+    assert [n.op_type for n in new.graph.node].count("Transpose") == 0
+    assert equivalence(model, new)["out"]["relative"] < 1e-5
+    # a pair that does not cancel becomes one transpose
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 2, 3, 4])
+    nodes = [helper.make_node("Transpose", ["x"], ["t1"], perm=[0, 2, 1, 3]),
+             helper.make_node("Transpose", ["t1"], ["out"], perm=[0, 1, 3, 2])]
+    m = helper.make_model(helper.make_graph(nodes, "g", [x], [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)]),
+                          opset_imports=[helper.make_opsetid("", 17)])
+    new, changes = rewrite(m, ["fold-transposes"])
+    assert [n.op_type for n in new.graph.node] == ["Transpose"]
+    assert list(new.graph.node[0].attribute[0].ints) == [0, 2, 3, 1]
+    assert equivalence(m, new)["out"]["relative"] == 0.0
+
+
+def test_constant_matmul_is_left_and_broadcast_heads_are_skipped_with_a_reason():
+    model = _matmul_model((1, 3, 4), (1, 4, 5), const_b=True)
+    new, changes = rewrite(model)
+    assert changes == [] and [n.op_type for n in new.graph.node].count("MatMul") == 1
+    model = _matmul_model((1, 2, 3, 4), (1, 1, 4, 5))
+    new, changes = rewrite(model)
+    assert len(changes) == 1 and not changes[0].applied and "broadcast" in changes[0].detail
+    assert dynamic_matmuls(new) == ["MatMul node 'mm'"]
+    assert equivalence(model, new)["out"]["relative"] == 0.0
+
+
+def test_unknown_rule_is_a_user_error():
+    with pytest.raises(UserError, match="unknown rewrite rule 'nope'"):
+        rewrite(_matmul_model((2, 3), (3, 2)), ["nope"])
+
+
+def test_cli_writes_the_rewrite_and_refuses_bad_input(tmp_path):
+    src = tmp_path / "m.onnx"
+    onnx.save(_matmul_model((1, 2, 6, 4), (1, 2, 4, 6)), str(src))
+    out = tmp_path / "m.rw.onnx"
+    res = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(out), "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 0, res.output
+    assert "MatMuls of two runtime tensors: 1 -> 0" in res.output
+    report = json.loads((tmp_path / "r.json").read_text())
+    assert report["applied"] == 1 and report["max_relative_diff"] < 1e-5
+    assert dynamic_matmuls(onnx.load(str(out))) == []
+    first = out.read_bytes()
+    CliRunner().invoke(main, ["rewrite", str(src), "-o", str(out)])
+    assert out.read_bytes() == first  # deterministic
+    bad = tmp_path / "bad.onnx"
+    bad.write_bytes(src.read_bytes()[:40])
+    for args in (["rewrite", str(bad), "-o", str(tmp_path / "x.onnx")],
+                 ["rewrite", str(tmp_path / "missing.onnx"), "-o", str(tmp_path / "x.onnx")],
+                 ["rewrite", str(src), "-o", str(tmp_path / "x.onnx"), "--rule", "nope"]):
+        res = CliRunner().invoke(main, args)
+        assert res.exit_code == 2, res.output
+        assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+        assert not (tmp_path / "x.onnx").exists()
+
+
+@pytest.mark.slow
+def test_softmax_attention_model_runs_all_integer_after_the_rewrite(tmp_path):
+    """seed000_softmax_mcu: its two attention MatMuls have no integer lowering; rewritten,
+    the whole model lowers, and on the NPU profile only the Softmax stays on the CPU."""
+    from edgevio import fileio
+    from edgevio.check import check
+    from edgevio.codegen import targets
+    from edgevio.export import export
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.quant.quantize import quantize
+
+    src, rewritten = tmp_path / "sm.onnx", tmp_path / "sm.rw.onnx"
+    export("seed000_softmax_mcu", src)
+    res = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(rewritten)])
+    assert res.exit_code == 0, res.output
+    assert "MatMuls of two runtime tensors: 2 -> 0" in res.output
+    shape = static_shapes(onnx.load(str(src)))["window"]
+    calib = {"window": np.random.default_rng(0).standard_normal((64,) + shape[1:]).astype(np.float32)}
+    fileio.write_npz(tmp_path / "cal.npz", calib)
+    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "sm.rw.q.onnx", sqnr=False)
+    prog = lower_qdq(tmp_path / "sm.rw.q.onnx")  # not partial: every node has an integer step
+    report = check(prog, targets.load("stm32n6-npu"))
+    on_cpu = [s["op"] for s in report["steps"] if s["unit"] == "cpu"]
+    assert on_cpu == ["softmax"], on_cpu
