@@ -534,7 +534,7 @@ class _Lowering:
         kind, x = self.input_value(node.input[0], node)
         wk, w = self.input_value(node.input[1], node)
         if kind != "act" or wk != "const" or w.data.ndim != 2:
-            raise self.fail(node, "MatMul between two runtime tensors (attention's QK^T or PV) has no integer lowering yet; it runs on the CPU of the STM32N6 (replace it, e.g. by convolutional self-attention as seed000_csa does).")
+            raise self.fail(node, "MatMul between two runtime tensors (attention's QK^T or PV) has no integer lowering; it runs on the CPU of the STM32N6 (run `edgevio rewrite` on the float model first: it becomes a Mul and a 1x1 Conv).")
         wt = QConst(np.ascontiguousarray(w.data.T), w.scale, w.zero_point, None if w.axis is None else 1 - w.axis)
         self._fc(node, x, wt, "", out_axis=0)
 

@@ -70,7 +70,7 @@ def why_not_quantizable(node: onnx.NodeProto, consts: dict[str, np.ndarray], sha
     if op == "MatMul":
         if node.input[1] in consts and consts[node.input[1]].ndim == 2:
             return None
-        return "MatMul between two runtime tensors (attention's QK^T or PV: runs in float on the CPU; convolutional self-attention, as in seed000_csa, avoids it)"
+        return "MatMul between two runtime tensors (attention's QK^T or PV: runs in float on the CPU; `edgevio rewrite` on the float model turns it into a Mul and a 1x1 Conv)"
     if op in BINARY or op == "Concat":
         return None
     if op in ELEMENTWISE_UNARY or op in ("AveragePool", "GlobalAveragePool", "MaxPool", "GlobalMaxPool"):
