@@ -27,7 +27,8 @@ from edgevio.lower.program import Program
 
 TEMPLATES = Path(__file__).resolve().parent / "templates"
 BOARD_FILES = ["board.h", "host/board_host.c", "an547/startup.c", "an547/uart.c", "an547/uart.h", "an547/link.ld",
-               "stm32n6570-dk/startup.c", "stm32n6570-dk/uart.c", "stm32n6570-dk/uart.h", "stm32n6570-dk/link.ld"]
+               "stm32n6570-dk/startup.c", "stm32n6570-dk/uart.c", "stm32n6570-dk/uart.h", "stm32n6570-dk/link.ld",
+               "serial_harness.c"]
 KERNEL_HEADERS = ["edgevio_arith.h", "edgevio_kernels.h", "edgevio_mve.h"]
 DEFAULT_VECTORS = 100
 DEFAULT_SEED = 0

@@ -1,0 +1,43 @@
+"""`edgevio validate BUILD/ --port PORT | --sim qemu`: the firmware over a serial line,
+every output byte against the reference."""
+
+from __future__ import annotations
+
+import click
+
+from edgevio.commands._common import emit_json, json_option
+from edgevio.errors import CheckFailed
+
+
+@click.command("validate")
+@click.argument("build_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--port", default=None, help="Serial port of the board: /dev/ttyACM0, a pty, or socket://HOST:PORT.")
+@click.option("--sim", type=click.Choice(["qemu"]), default=None,
+              help="Run the serial harness in QEMU mps3-an547, UART0 on a loopback socket.")
+@click.option("--inputs", type=click.Path(dir_okay=False), default=None,
+              help="Test inputs (.npz, calibration format) instead of the build's own vectors.")
+@click.option("--baud", default=115200, show_default=True, type=click.IntRange(min=1200), help="Baud rate.")
+@click.option("--timeout", default=10.0, show_default=True, type=click.FloatRange(min=0.1),
+              help="Seconds to wait for each reply.")
+@click.option("--quit/--no-quit", "quit_after", default=None,
+              help="Ask the harness to return from main when done (default: only in QEMU).")
+@json_option
+def command(build_dir, port, sim, inputs, baud, timeout, quit_after, json_path):
+    """Send BUILD_DIR's test vectors to its serial harness (`make -C BUILD_DIR m55-serial` or
+    `n6dk-serial`, flashed on the board; built and started for --sim qemu), and compare every
+    output byte with the reference interpreter. Exit 1 if a byte differs, 2 if the link or
+    the device misbehaves (no reply within --timeout, a bad CRC, another model)."""
+    from edgevio.serial.validate import validate_build
+
+    r = validate_build(build_dir, port, sim, inputs, baud, timeout, quit_after)
+    click.echo(f"validate {build_dir} on {r['device']}: {r['vectors']} vectors, {r['bytes_compared']} bytes "
+               f"compared, {r['bytes_differing']} bytes differing")
+    t = r["timing"]
+    if "instructions_per_inference" in t:
+        click.echo(f"~{t['instructions_per_inference']:.0f} instructions per inference (QEMU icount)")
+    elif "seconds_per_inference" in t:
+        click.echo(f"{t['seconds_per_inference'] * 1e6:.1f} us per inference on the device")
+    emit_json(json_path, r)
+    if not r["ok"]:
+        raise CheckFailed(f"{r['bytes_differing']} of {r['bytes_compared']} output bytes differ "
+                          f"(first at vector {r['first_mismatching_vector']}).")

@@ -1,0 +1,1 @@
+"""Serial links to a board or QEMU: transport, the validation protocol, validation."""

@@ -1,0 +1,125 @@
+"""The framed request/reply protocol of the serial validation harness (host side).
+
+The device side is firmware/boards/serial_harness.c; the frame, both ways:
+
+    0xA5 0x5A | type (1 byte) | length (u32 LE) | payload | CRC-32 (u32 LE, zlib's)
+
+with the CRC over type, length and payload. Requests 'I' (info), 'R' (run one inference on
+the concatenated inputs), 'Q' (quit); replies 'i', 'r', 'q', or 'e' (an error code byte and
+an ASCII reason). Every read is bounded by a deadline; a reply that is late, cut short or
+fails its CRC is one clear sentence (SerialError), never a hang.
+"""
+
+from __future__ import annotations
+
+import struct
+import time
+import zlib
+from dataclasses import dataclass
+
+from edgevio.errors import UserError
+
+SYNC = b"\xa5\x5a"
+INFO_MAGIC = b"EVSH1\0"
+MAX_PAYLOAD = 1 << 24
+
+
+class SerialError(UserError):
+    """The link or the device misbehaved (exit 2: nothing was validated)."""
+
+
+def encode(kind: bytes, payload: bytes = b"") -> bytes:
+    body = kind + struct.pack("<I", len(payload)) + payload
+    return SYNC + body + struct.pack("<I", zlib.crc32(body))
+
+
+@dataclass
+class DeviceInfo:
+    inputs: list[int]    # bytes per input, program order
+    outputs: list[int]   # bytes per output
+    steps: int
+    arena_bytes: int
+    tick_hz: int
+
+    @classmethod
+    def decode(cls, payload: bytes) -> DeviceInfo:
+        if len(payload) < 26 or payload[:6] != INFO_MAGIC:
+            raise SerialError("the device's info reply is not an edgevio serial harness's (bad magic).")
+        n_in, n_out, steps, arena, hz = struct.unpack_from("<5I", payload, 6)
+        sizes = list(struct.unpack_from(f"<{n_in + n_out}I", payload, 26)) if len(payload) == 26 + 4 * (n_in + n_out) else None
+        if sizes is None:
+            raise SerialError(f"the device's info reply has {len(payload)} bytes, not the {26 + 4 * (n_in + n_out)} "
+                              f"its {n_in} inputs and {n_out} outputs need.")
+        return cls(sizes[:n_in], sizes[n_in:], steps, arena, hz)
+
+
+class Link:
+    """Requests and replies over an open pyserial port (any object with read/write)."""
+
+    def __init__(self, port, name: str, timeout: float = 10.0):
+        self.port, self.name, self.timeout = port, name, timeout
+
+    def _read_exact(self, n: int, deadline: float, what: str) -> bytes:
+        buf = bytearray()
+        while len(buf) < n:
+            if time.monotonic() > deadline:
+                raise SerialError(f"{self.name}: no complete {what} within {self.timeout:g} s "
+                                  f"(got {len(buf)} of {n} bytes); is the serial harness running there?")
+            chunk = self.port.read(n - len(buf))
+            if chunk:
+                buf += chunk
+        return bytes(buf)
+
+    def read_frame(self, timeout: float | None = None) -> tuple[bytes, bytes]:
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+        prev = b""
+        while True:  # skip anything before the sync bytes (boot messages, line noise)
+            b = self._read_exact(1, deadline, "reply")
+            if prev == SYNC[:1] and b == SYNC[1:]:
+                break
+            prev = b
+        head = self._read_exact(5, deadline, "reply header")
+        kind, n = head[:1], struct.unpack("<I", head[1:])[0]
+        if n > MAX_PAYLOAD:
+            raise SerialError(f"{self.name}: reply announces {n} bytes, more than any model's outputs; the line is corrupt.")
+        payload = self._read_exact(n, deadline, f"{n}-byte reply")
+        crc = struct.unpack("<I", self._read_exact(4, deadline, "reply CRC"))[0]
+        if crc != zlib.crc32(head + payload):
+            raise SerialError(f"{self.name}: a reply failed its CRC check (the line is corrupt or the baud rate is wrong).")
+        return kind, payload
+
+    def request(self, kind: bytes, payload: bytes, expect: bytes, timeout: float | None = None) -> bytes:
+        self.port.write(encode(kind, payload))
+        got, body = self.read_frame(timeout)
+        if got == b"e":
+            code = body[0] if body else -1
+            raise SerialError(f"{self.name}: the device refused the request (code {code}: "
+                              f"{body[1:].decode('ascii', 'replace')}).")
+        if got != expect:
+            raise SerialError(f"{self.name}: expected a {expect!r} reply, got {got!r}.")
+        return body
+
+    def info(self) -> DeviceInfo:
+        return DeviceInfo.decode(self.request(b"I", b"", b"i"))
+
+    def run(self, inputs: bytes, n_outputs: int) -> tuple[bytes, int]:
+        """One inference: (output bytes, device ticks)."""
+        body = self.request(b"R", inputs, b"r")
+        if len(body) != 8 + n_outputs:
+            raise SerialError(f"{self.name}: the device returned {len(body) - 8} output bytes, expected {n_outputs}.")
+        hi, lo = struct.unpack_from("<II", body)
+        return body[8:], (hi << 32) | lo
+
+    def quit(self) -> None:
+        self.request(b"Q", b"", b"q")
+
+
+def open_port(url: str, baud: int = 115200, timeout: float = 10.0):
+    """A pyserial port: a device path (/dev/ttyACM0), a pty, or a URL (socket://host:port,
+    loop://). Failure to open is one sentence."""
+    import serial
+
+    try:
+        return serial.serial_for_url(url, baudrate=baud, timeout=min(timeout, 0.5), write_timeout=timeout)
+    except (serial.SerialException, ValueError, OSError) as exc:
+        raise SerialError(f"cannot open serial port {url}: {exc}.") from None

@@ -1,0 +1,102 @@
+"""`edgevio validate`: the firmware on a board (or QEMU) over its serial port, output bytes
+against the reference interpreter's.
+
+The device runs the serial harness (firmware/boards/serial_harness.c, `make m55-serial` /
+`make n6dk-serial`); the host checks that the device's model has this build's input and
+output sizes, sends every test vector, and compares every output byte. Library function
+`validate_build`; the CLI verb is edgevio/commands/validate.py.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from edgevio import fileio
+from edgevio.errors import UserError
+from edgevio.serial.protocol import Link, SerialError, open_port
+from edgevio.sim import make, qemu
+
+
+def _vectors(program, build_dir: Path, inputs_path) -> tuple[dict, dict]:
+    from edgevio.refint.interpreter import run_program
+    from edgevio.verify import load_inputs
+
+    if inputs_path is None:
+        return (fileio.read_npz(build_dir / "vectors.npz", "test vectors"),
+                fileio.read_npz(build_dir / "expected.npz", "expected outputs"))
+    inputs = load_inputs(program, inputs_path)
+    return inputs, run_program(program, inputs)
+
+
+@contextlib.contextmanager
+def _device(build_dir: Path, port: str | None, sim: str | None, baud: int, timeout: float):
+    if sim == "qemu":
+        from edgevio.serial.qemu_link import serial_harness
+
+        make.build(build_dir, "m55-serial")
+        with serial_harness(build_dir / "fw_m55_serial.elf", timeout) as (ser, url):
+            yield ser, f"QEMU {qemu.MACHINE} UART0 at {url}"
+        return
+    ser = open_port(port, baud, timeout)
+    try:
+        yield ser, port
+    finally:
+        ser.close()
+
+
+def validate_build(build_dir: str | Path, port: str | None = None, sim: str | None = None,
+                   inputs_path: str | Path | None = None, baud: int = 115200, timeout: float = 10.0,
+                   quit_after: bool | None = None) -> dict[str, Any]:
+    """Validate over `port` (a device, pty or URL) or `sim="qemu"`. Returns the report."""
+    from edgevio.verify import load_build
+
+    if (port is None) == (sim is None):
+        raise UserError("give either --port (a board's serial port) or --sim qemu.")
+    if sim not in (None, "qemu"):
+        raise UserError(f"unknown simulator {sim!r} (validate supports qemu).")
+    build_dir, program, build = load_build(build_dir)
+    inputs, expected = _vectors(program, build_dir, inputs_path)
+    n = int(next(iter(inputs.values())).shape[0])
+    in_sizes = [program.tensors[k].size for k in program.inputs]
+    out_sizes = [program.tensors[k].size for k in program.outputs]
+    ins = [np.ascontiguousarray(inputs[k], dtype=np.int8).reshape(n, -1) for k in program.inputs]
+    want = [np.ascontiguousarray(expected[k], dtype=np.int8).reshape(n, -1) for k in program.outputs]
+    with _device(build_dir, port, sim, baud, timeout) as (ser, name):
+        link = Link(ser, name, timeout)
+        info = link.info()
+        if info.inputs != in_sizes or info.outputs != out_sizes:
+            raise SerialError(f"{name} runs a different model: inputs {info.inputs} and outputs {info.outputs} bytes, "
+                              f"this build's are {in_sizes} and {out_sizes}; flash this build's serial harness.")
+        differing = compared = 0
+        first_bad = None
+        per_output = {k: 0 for k in program.outputs}
+        ticks = []
+        for v in range(n):
+            got, t = link.run(b"".join(a[v].tobytes() for a in ins), sum(out_sizes))
+            ticks.append(t)
+            off = 0
+            for k, w in zip(program.outputs, want):
+                d = int((np.frombuffer(got[off:off + w.shape[1]], dtype=np.int8) != w[v]).sum())
+                off += w.shape[1]
+                per_output[k] += d
+                differing += d
+                compared += w.shape[1]
+                if d and first_bad is None:
+                    first_bad = v
+        if sim == "qemu" if quit_after is None else quit_after:
+            link.quit()  # the harness returns from main: QEMU exits
+    per = float(np.mean(ticks)) if ticks else 0.0
+    timing: dict[str, Any] = {"ticks_per_inference": per, "tick_hz": info.tick_hz}
+    if sim == "qemu":
+        timing["instructions_per_inference"] = per * qemu.INSTRUCTIONS_PER_SYSTICK
+    elif info.tick_hz:
+        timing["seconds_per_inference"] = per / info.tick_hz
+    return {"build": str(build_dir), "device": name, "target": build.get("target"), "vectors": n,
+            "bytes_compared": compared, "bytes_differing": differing,
+            "outputs": {k: {"bytes": int(w.size), "differing": per_output[k]} for k, w in zip(program.outputs, want)},
+            "first_mismatching_vector": first_bad, "device_info": info.__dict__, "timing": timing,
+            "ok": differing == 0}
