@@ -6,8 +6,9 @@ operator table and memory (`edgevio check`), run auto-regressively in int8 with
 the integer reference on held-out trajectories (ATE/ARE against float and IMU dead
 reckoning, via `edgevio evaluate`; the graph outputs the pose increment and the host
 composes the absolute pose in float, as the ONNX metadata edgevio.output_kind says), compiled to C, built for the host and a Cortex-M55,
-and verified byte for byte on both (QEMU mps3-an547 when installed). Every stage is the
-real CLI command, printed before it runs.
+and verified byte for byte on both (QEMU mps3-an547 when installed), then validated over
+the Cortex-M55's UART as a board would be (`edgevio validate`). Every stage is the real
+CLI command, printed before it runs.
 
     python -m edgevio.demo [BUILD_DIR] [--quick]
 """
@@ -136,6 +137,11 @@ def main(argv: list[str]) -> int:
     sh(edgevio("verify", build / "fw", "--sim", "host", "--no-placement", "--json", build / "verify_host.json"), log)
     if have_arm and have_qemu:
         sh(edgevio("verify", build / "fw", "--sim", "qemu", "--profile", "--no-placement", "--json", build / "verify_qemu.json"), log)
+        # the same firmware behind its UART, as on a board: 64 held-out windows over a socket
+        heldout = fileio.read_npz(build / "heldout.npz", "held-out windows")
+        fileio.write_npz(build / "serial.npz", {k: v[:64] for k, v in heldout.items()})
+        sh(edgevio("validate", build / "fw", "--sim", "qemu", "--inputs", build / "serial.npz",
+                   "--json", build / "validate_qemu.json"), log)
     else:
         print("\n(skipping the Cortex-M55 run: install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
 
@@ -162,6 +168,9 @@ def main(argv: list[str]) -> int:
     if (build / "verify_qemu.json").exists():
         vq = json.loads((build / "verify_qemu.json").read_text())
         print(f"firmware vs reference: {json.dumps({k: vq[k] for k in vq if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (Cortex-M55, QEMU)")
+    if (build / "validate_qemu.json").exists():
+        va = json.loads((build / "validate_qemu.json").read_text())
+        print(f"firmware vs reference over UART0: {json.dumps({k: va[k] for k in va if k in ('vectors', 'bytes_compared', 'bytes_differing')})} (serial harness, QEMU)")
     print(f"total {time.perf_counter() - t_start:.0f} s; artefacts in {build}/")
     fileio.write_json(build / "demo.json", {"steps": log, "evaluate": results})
     return 0

@@ -35,3 +35,14 @@ def requantize_float(prog: Program, tensor: str, values: np.ndarray) -> np.ndarr
 def agreement(a: np.ndarray, b: np.ndarray) -> tuple[int, float]:
     d = np.abs(a.astype(np.int32) - b.astype(np.int32))
     return int(d.max()), float((d == 0).mean())
+
+
+def allops_build(root, target: str, n_vectors: int):
+    """A build directory of the hand-built all-ops program for `target`, under root."""
+    from edgevio.codegen import testmodels
+    from edgevio.commands.compile import compile_model
+
+    (root / "prog").mkdir()
+    testmodels.allops().save(root / "prog")
+    compile_model(root / "prog", target, root / "b", n_vectors=n_vectors)
+    return root / "b"

@@ -14,6 +14,7 @@ import pytest
 from click.testing import CliRunner
 
 from edgevio.cli import cli as main
+from helpers import allops_build
 from edgevio.serial import elfimage
 from edgevio.serial.bootloader import ACK, NACK, Bootloader, open_port
 from edgevio.serial.protocol import SerialError
@@ -176,14 +177,7 @@ def sim():
 
 @pytest.fixture(scope="module")
 def n6_build(tmp_path_factory):
-    from edgevio.codegen import testmodels
-    from edgevio.commands.compile import compile_model
-
-    root = tmp_path_factory.mktemp("flash")
-    (root / "prog").mkdir()
-    testmodels.allops().save(root / "prog")
-    compile_model(root / "prog", "stm32n6-npu", root / "b", n_vectors=4)
-    return root / "b"
+    return allops_build(tmp_path_factory.mktemp("flash"), "stm32n6-npu", n_vectors=4)
 
 
 def test_client_commands_against_the_simulated_bootloader(sim):

@@ -17,20 +17,14 @@ import serial
 from click.testing import CliRunner
 
 from edgevio.cli import cli as main
+from helpers import allops_build
 from edgevio.serial.protocol import SYNC, Link, SerialError, encode
 from edgevio.serial.validate import validate_build
 
 
 @pytest.fixture(scope="module")
 def build(tmp_path_factory):
-    from edgevio.codegen import testmodels
-    from edgevio.commands.compile import compile_model
-
-    root = tmp_path_factory.mktemp("validate")
-    (root / "prog").mkdir()
-    testmodels.allops().save(root / "prog")
-    compile_model(root / "prog", "cortex-m55", root / "b", n_vectors=12)
-    return root / "b"
+    return allops_build(tmp_path_factory.mktemp("validate"), "cortex-m55", n_vectors=12)
 
 
 def test_frames_round_trip_and_garbage_before_sync_is_skipped():

@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import click
 
-from edgevio.commands._common import emit_json, json_option
+from edgevio.commands._common import emit_json, json_option, timing_line
 from edgevio.errors import CheckFailed
 
 
@@ -32,11 +32,9 @@ def command(build_dir, port, sim, inputs, baud, timeout, quit_after, json_path):
     r = validate_build(build_dir, port, sim, inputs, baud, timeout, quit_after)
     click.echo(f"validate {build_dir} on {r['device']}: {r['vectors']} vectors, {r['bytes_compared']} bytes "
                f"compared, {r['bytes_differing']} bytes differing")
-    t = r["timing"]
-    if "instructions_per_inference" in t:
-        click.echo(f"~{t['instructions_per_inference']:.0f} instructions per inference (QEMU icount)")
-    elif "seconds_per_inference" in t:
-        click.echo(f"{t['seconds_per_inference'] * 1e6:.1f} us per inference on the device")
+    line = timing_line(r["timing"], "the device")
+    if line:
+        click.echo(line)
     emit_json(json_path, r)
     if not r["ok"]:
         raise CheckFailed(f"{r['bytes_differing']} of {r['bytes_compared']} output bytes differ "

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from edgevio.commands._common import emit_json, json_option
+from edgevio.commands._common import emit_json, json_option, timing_line
 from edgevio.errors import CheckFailed
 from edgevio.verify import SIMS, verify_build
 
@@ -35,11 +35,9 @@ def command(build_dir, inputs, sim, sanitize, profile, placement, json_path):
     mem = r["memory"]
     click.echo(f"verify {build_dir} --sim {sim}: {r['vectors']} vectors, {r['bytes_compared']} bytes compared, "
                f"{r['bytes_differing']} bytes differing")
-    t = r["timing"]
-    if "instructions_per_inference" in t:
-        click.echo(f"~{t['instructions_per_inference']:.0f} instructions per inference (QEMU icount)")
-    elif "seconds_per_inference" in t:
-        click.echo(f"{t['seconds_per_inference'] * 1e6:.1f} us per inference on the host")
+    line = timing_line(r["timing"], "the host")
+    if line:
+        click.echo(line)
     click.echo(f"memory: weights {mem['weights_bytes']} B, arena {mem['arena_bytes']} B, liveness lower bound "
                f"{mem['liveness_lower_bound']} B (x{mem['arena_over_bound']}), I/O {sum(mem['io_bytes'].values())} B")
     if r["profile"]:

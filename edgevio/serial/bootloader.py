@@ -14,6 +14,7 @@ from __future__ import annotations
 import time
 from functools import reduce
 
+from edgevio.serial import protocol
 from edgevio.serial.protocol import SerialError
 
 ACK, NACK = 0x79, 0x1F
@@ -134,10 +135,4 @@ class Bootloader:
 
 def open_port(url: str, baud: int = 115200, timeout: float = 5.0):
     """The port at 8E1, as the bootloader requires."""
-    import serial
-
-    try:
-        return serial.serial_for_url(url, baudrate=baud, parity=serial.PARITY_EVEN, timeout=min(timeout, 0.5),
-                                     write_timeout=timeout)
-    except (serial.SerialException, ValueError, OSError) as exc:
-        raise SerialError(f"cannot open serial port {url}: {exc}.") from None
+    return protocol.open_port(url, baud, timeout, parity="E")

@@ -114,12 +114,14 @@ class Link:
         self.request(b"Q", b"", b"q")
 
 
-def open_port(url: str, baud: int = 115200, timeout: float = 10.0):
+def open_port(url: str, baud: int = 115200, timeout: float = 10.0, parity: str = "N"):
     """A pyserial port: a device path (/dev/ttyACM0), a pty, or a URL (socket://host:port,
-    loop://). Failure to open is one sentence."""
+    loop://); parity "N" (the harness, 8N1) or "E" (the STM32 bootloader, 8E1). Reads
+    return within 0.5 s so every caller's deadline holds. Failure to open is one sentence."""
     import serial
 
     try:
-        return serial.serial_for_url(url, baudrate=baud, timeout=min(timeout, 0.5), write_timeout=timeout)
+        return serial.serial_for_url(url, baudrate=baud, parity=parity, timeout=min(timeout, 0.5),
+                                     write_timeout=timeout)
     except (serial.SerialException, ValueError, OSError) as exc:
         raise SerialError(f"cannot open serial port {url}: {exc}.") from None
