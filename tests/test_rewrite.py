@@ -153,3 +153,89 @@ def test_softmax_attention_model_runs_all_integer_after_the_rewrite(tmp_path):
     report = check(prog, targets.load("stm32n6-npu"))
     on_cpu = [s["op"] for s in report["steps"] if s["unit"] == "cpu"]
     assert on_cpu == ["softmax"], on_cpu
+
+
+def _lstm_model(t=5, n_in=3, hid=4, direction="forward", with_bias=True, init_state=None, batch=1,
+                outputs=("Y", "Y_h", "Y_c")) -> onnx.ModelProto:
+    rng = np.random.default_rng(3)
+    dirs = 2 if direction == "bidirectional" else 1
+    inits = [numpy_helper.from_array(rng.standard_normal((dirs, 4 * hid, n_in)).astype(np.float32) * 0.5, "W"),
+             numpy_helper.from_array(rng.standard_normal((dirs, 4 * hid, hid)).astype(np.float32) * 0.5, "R")]
+    ins = ["xs", "W", "R", "", "", "", ""]
+    if with_bias:
+        inits.append(numpy_helper.from_array(rng.standard_normal((dirs, 8 * hid)).astype(np.float32) * 0.2, "B"))
+        ins[3] = "B"
+    if init_state == "const":
+        inits += [numpy_helper.from_array(rng.standard_normal((dirs, batch, hid)).astype(np.float32) * 0.3, n) for n in ("h0", "c0")]
+        ins[5:7] = ["h0", "c0"]
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [batch, t, n_in])
+    nodes = [helper.make_node("Transpose", ["x"], ["xs"], perm=[1, 0, 2]),
+             helper.make_node("LSTM", ins, list(outputs), name="lstm", hidden_size=hid, direction=direction)]
+    outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in outputs if o]
+    model = helper.make_model(helper.make_graph(nodes, "g", [x], outs, inits), opset_imports=[helper.make_opsetid("", 17)])
+    return onnx.shape_inference.infer_shapes(model)
+
+
+@pytest.mark.parametrize("kw", [
+    {},
+    {"direction": "reverse"},
+    {"init_state": "const"},
+    {"with_bias": False, "outputs": ("Y",)},
+    {"outputs": ("", "Y_h")},
+])
+def test_lstm_unrolls_into_npu_ops_with_the_same_outputs(kw):
+    model = _lstm_model(**kw)
+    new, changes = rewrite(model)
+    assert [c.rule for c in changes if c.applied][:1] == ["lstm-unroll"]
+    ops = {n.op_type for n in new.graph.node}
+    assert "LSTM" not in ops and ops <= {"Transpose", "Conv", "Slice", "Reshape", "Gemm", "Add", "Split", "Sigmoid",
+                                         "Tanh", "Mul", "Concat"}
+    eq = equivalence(model, new)
+    assert all(v["relative"] < 1e-5 for v in eq.values()), eq
+
+
+def test_lstm_outside_the_supported_form_is_skipped_with_a_reason():
+    for kw, reason in (({"direction": "bidirectional"}, "direction bidirectional"), ({"batch": 2}, "batch 2")):
+        model = _lstm_model(**kw)
+        new, changes = rewrite(model)
+        assert len(changes) == 1 and not changes[0].applied and reason in changes[0].detail
+        assert [n.op_type for n in new.graph.node].count("LSTM") == 1
+
+
+@pytest.mark.parametrize("index", [2, -1])
+def test_gather_of_a_constant_index_becomes_slice_and_squeeze(index):
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 5, 3])
+    nodes = [helper.make_node("Gather", ["x", "i"], ["out"], axis=1)]
+    inits = [numpy_helper.from_array(np.array(index, dtype=np.int64), "i")]
+    m = onnx.shape_inference.infer_shapes(helper.make_model(
+        helper.make_graph(nodes, "g", [x], [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)], inits),
+        opset_imports=[helper.make_opsetid("", 17)]))
+    new, changes = rewrite(m)
+    assert [n.op_type for n in new.graph.node] == ["Slice", "Squeeze"]
+    assert equivalence(m, new)["out"]["relative"] == 0.0
+
+
+@pytest.mark.slow
+def test_lstm_model_lowers_fully_after_the_rewrite(tmp_path):
+    """seed004_io_lstm: two stacked LSTMs (no integer lowering) and a Gather; rewritten,
+    every MAC is on the NPU and only data-movement slices stay on the CPU."""
+    from edgevio import fileio
+    from edgevio.check import check
+    from edgevio.codegen import targets
+    from edgevio.export import export
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.quant.quantize import quantize
+
+    src, rewritten = tmp_path / "lstm.onnx", tmp_path / "lstm.rw.onnx"
+    export("seed004_io_lstm", src)
+    res = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(rewritten)])
+    assert res.exit_code == 0, res.output
+    shape = static_shapes(onnx.load(str(src)))["imu"]
+    fileio.write_npz(tmp_path / "cal.npz", {"imu": np.random.default_rng(0).standard_normal((16,) + shape[1:]).astype(np.float32)})
+    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "q.onnx", sqnr=False)
+    prog = lower_qdq(tmp_path / "q.onnx")
+    report = check(prog, targets.load("stm32n6-npu"))
+    assert {s["op"] for s in report["steps"] if s["unit"] == "cpu"} == {"slice"}
+    assert report["summary"]["npu_mac_share"] == 1.0 and report["summary"]["unlowered_steps"] == 0
+    # one copy of each recurrent weight matrix, not one per step
+    assert report["memory"]["weights_bytes"] < 700_000

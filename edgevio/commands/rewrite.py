@@ -17,7 +17,7 @@ def _rule_names() -> str:
 @click.argument("model", type=click.Path())
 @click.option("-o", "--output", required=True, type=click.Path(dir_okay=False), help="ONNX file to write.")
 @click.option("--rule", "rules", multiple=True,
-              help="Apply only this rule (repeatable; default: all). Rules: matmul-to-mul-conv, fold-transposes.")
+              help="Apply only this rule (repeatable; default: all). Rules: lstm-unroll, matmul-to-mul-conv, gather-to-slice, fold-transposes.")
 @click.option("--no-verify", is_flag=True, help="Skip the onnxruntime equivalence check.")
 @json_option
 def command(model, output, rules, no_verify, json_path):
@@ -25,8 +25,9 @@ def command(model, output, rules, no_verify, json_path):
     onnxruntime, on random inputs, that it computes the same outputs (exit 1 if they differ
     by more than 1e-4 of the output's magnitude; nothing is written then). A MatMul of two
     runtime tensors (attention) becomes a broadcast Mul and a grouped 1x1 Conv with a
-    constant ones kernel; transposes that cancel are removed. Every change, and every match
-    skipped with its reason, is reported."""
+    constant ones kernel; an LSTM is unrolled over its static length into Conv/Gemm, Sigmoid,
+    Tanh, Mul and Add; a constant-index Gather becomes a Slice; transposes that cancel are
+    removed. Every change, and every match skipped with its reason, is reported."""
     from edgevio.graph.rewrite import render, rewrite_file
 
     report = rewrite_file(model, output, list(rules) or None, verify=not no_verify)

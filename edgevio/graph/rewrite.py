@@ -15,9 +15,21 @@ Rules:
   smaller side is first materialized by a Concat of copies. The cost is memory: P and the
   materialized operand have H*K*M*N elements each. In int8 each product is rounded before
   the sum, unlike an int32-accumulated MatMul: the quantizer's SQNR report measures it.
+- `lstm-unroll`: a one-direction LSTM of static length T (batch 1, constant weights and
+  initial states, default activations), which the NPU does not have and edgevio cannot
+  lower, becomes one 1x1 Conv projecting every step's input at once, then per step a Slice
+  of that projection, a Gemm of the previous hidden state, Split into the i, o, f, c gates,
+  Sigmoid x3, Tanh x2, Mul x3 and Add (ONNX's LSTM equations). Every MAC is then an NPU op;
+  the slices are data movement the profile leaves on the CPU, and each step costs the
+  NPU's per-step overhead (measure with `edgevio check`). The lowering stores the shared
+  recurrent weights once.
+- `gather-to-slice`: Gather of one constant index becomes Slice + Squeeze.
 - `fold-transposes`: Transpose of a Transpose (the first read by nothing else) becomes one
   Transpose, or nothing when the two cancel (as the Transpose feeding attention's Q K^T
   and the rule above's own do).
+
+Constant subgraphs (shape arithmetic, an LSTM's zero initial state built from Shape and
+Expand) are folded first.
 """
 
 from __future__ import annotations
@@ -31,7 +43,7 @@ from onnx import helper
 
 from edgevio.errors import UserError
 from edgevio.onnxutil import attr, node_label, static_shapes
-from edgevio.quant.prepare import _Graph, _topo_sort, remove_dead
+from edgevio.quant.prepare import _Graph, _topo_sort, fold_constants, remove_dead
 
 
 @dataclass
@@ -147,9 +159,124 @@ def _fold_transposes(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     return Change(rule, label, True, f"perm {p1} then {p2}: one Transpose, perm {combined}")
 
 
+def _const_array(ctx: _Context, name: str) -> np.ndarray | None:
+    return None if not name else ctx.g.inits.get(name)
+
+
+def _lstm_unroll(ctx: _Context, node: onnx.NodeProto) -> Change | None:
+    """A one-direction LSTM of static length T, batch 1, constant weights, becomes T steps of
+    Conv/Gemm, Split, Sigmoid, Tanh, Mul and Add (ONNX LSTM semantics, gates i, o, f, c)."""
+    if node.op_type != "LSTM":
+        return None
+    rule, label = "lstm-unroll", node_label(node)
+    ins = list(node.input) + [""] * (8 - len(node.input))
+    x, w_name, r_name, b_name, seq_lens, h0_name, c0_name, p_name = ins[:8]
+    sx = ctx.shapes.get(x)
+    direction = attr(node, "direction", b"forward")
+    direction = direction.decode() if isinstance(direction, bytes) else direction
+    acts = [a.decode() if isinstance(a, bytes) else a for a in attr(node, "activations", [])]
+    why = None
+    if sx is None or len(sx) != 3:
+        why = "the input has no static (T, batch, input) shape"
+    elif sx[1] != 1:
+        why = f"batch {sx[1]} (batch 1 supported)"
+    elif direction not in ("forward", "reverse"):
+        why = f"direction {direction} (forward and reverse supported)"
+    elif int(attr(node, "layout", 0)) != 0 or attr(node, "clip") is not None or int(attr(node, "input_forget", 0)):
+        why = "layout, clip or input_forget set"
+    elif acts and [a.lower() for a in acts] != ["sigmoid", "tanh", "tanh"]:
+        why = f"activations {acts} (the default Sigmoid, Tanh, Tanh supported)"
+    elif seq_lens or p_name:
+        why = "sequence_lens or peepholes given"
+    elif any(_const_array(ctx, n) is None for n in (w_name, r_name)) or (b_name and _const_array(ctx, b_name) is None) \
+            or any(n and _const_array(ctx, n) is None for n in (h0_name, c0_name)):
+        why = "weights, bias or initial states computed at run time"
+    if why:
+        return Change(rule, label, False, f"skipped: {why}")
+    t_len, _, n_in = sx
+    w = _const_array(ctx, w_name)[0].astype(np.float32)   # (4H, I)
+    r = _const_array(ctx, r_name)[0].astype(np.float32)   # (4H, H)
+    hid = r.shape[1]
+    b = _const_array(ctx, b_name)[0].astype(np.float32) if b_name else np.zeros(8 * hid, np.float32)
+    h0 = _const_array(ctx, h0_name)
+    c0 = _const_array(ctx, c0_name)
+    h0 = None if h0 is None or not np.any(h0) else h0.reshape(1, hid).astype(np.float32)
+    c0 = None if c0 is None or not np.any(c0) else c0.reshape(1, hid).astype(np.float32)
+    base = (node.name or "lstm").strip("/").replace("/", "_")
+    nodes: list[onnx.NodeProto] = []
+
+    def add(op, inputs, suffix, n_out=1, **attrs):
+        outs = [ctx.fresh(f"{base}_{suffix}" + (f"_{k}" if n_out > 1 else "")) for k in range(n_out)]
+        nodes.append(helper.make_node(op, inputs, outs, name=outs[0], **attrs))
+        return outs if n_out > 1 else outs[0]
+
+    # the input projection of every step at once: a 1x1 Conv over time, (1, I, T) -> (1, 4H, T)
+    xt = add("Transpose", [x], "x_nct", perm=[1, 2, 0])
+    xp = add("Conv", [xt, ctx.const(f"{base}_W", w.reshape(4 * hid, n_in, 1)), ctx.const(f"{base}_B", b[:4 * hid] + b[4 * hid:])],
+             "x_proj", kernel_shape=[1])
+    r_t = ctx.const(f"{base}_R", r)
+    split = ctx.const(f"{base}_split", np.full(4, hid, dtype=np.int64))
+    h, c = (ctx.const(f"{base}_h0", h0) if h0 is not None else None), (ctx.const(f"{base}_c0", c0) if c0 is not None else None)
+    order = range(t_len) if direction == "forward" else range(t_len - 1, -1, -1)
+    hs: dict[int, str] = {}
+    for t in order:
+        s = f"t{t}"
+        g = add("Slice", [xp, ctx.const(f"{base}_st", np.array([t], np.int64)), ctx.const(f"{base}_en", np.array([t + 1], np.int64)),
+                          ctx.const(f"{base}_ax", np.array([2], np.int64))], f"{s}_xp")
+        g = add("Reshape", [g, ctx.const(f"{base}_shape", np.array([1, 4 * hid], np.int64))], f"{s}_xp2")
+        if h is not None:
+            g = add("Add", [g, add("Gemm", [h, r_t], f"{s}_hr", transB=1)], f"{s}_gates")
+        gi, go, gf, gc = add("Split", [g, split], f"{s}_gate", n_out=4, axis=1)
+        i_t, o_t, f_t = (add("Sigmoid", [v], f"{s}_{k}") for v, k in ((gi, "i"), (go, "o"), (gf, "f")))
+        cand = add("Tanh", [gc], f"{s}_cand")
+        ic = add("Mul", [i_t, cand], f"{s}_ic")
+        c = ic if c is None else add("Add", [add("Mul", [f_t, c], f"{s}_fc"), ic], f"{s}_c")
+        h = add("Mul", [o_t, add("Tanh", [c], f"{s}_tanh_c")], f"{s}_h")
+        hs[t] = h
+    outs = list(node.output) + [""] * (3 - len(node.output))
+    y, y_h, y_c = outs[:3]
+    shape4 = ctx.const(f"{base}_shape", np.array([1, 1, 1, hid], np.int64))
+    if y:
+        steps = [add("Reshape", [hs[t], shape4], f"t{t}_y") for t in range(t_len)]
+        nodes.append(helper.make_node("Concat", steps, [y], name=ctx.fresh(f"{base}_Y"), axis=0))
+    shape3 = ctx.const(f"{base}_shape", np.array([1, 1, hid], np.int64))
+    if y_h:
+        nodes.append(helper.make_node("Reshape", [h, shape3], [y_h], name=ctx.fresh(f"{base}_Y_h")))
+    if y_c:
+        nodes.append(helper.make_node("Reshape", [c, shape3], [y_c], name=ctx.fresh(f"{base}_Y_c")))
+    i = ctx.g.nodes.index(node)
+    ctx.g.nodes[i:i + 1] = nodes
+    return Change(rule, label, True, f"{direction}, T={t_len}, hidden {hid}: {len(nodes)} nodes "
+                  f"(one input-projection Conv, then per step Gemm, Split, Sigmoid x3, Tanh x2, Mul x3, Add)")
+
+
+def _gather_to_slice(ctx: _Context, node: onnx.NodeProto) -> Change | None:
+    """Gather of one constant index: Slice of that position, then Squeeze of the axis."""
+    if node.op_type != "Gather" or not ctx.is_const(node.input[1]):
+        return None
+    idx = np.asarray(ctx.g.inits[node.input[1]])
+    data_shape = ctx.shapes.get(node.input[0])
+    if idx.ndim != 0 or data_shape is None:
+        return Change("gather-to-slice", node_label(node), False, "skipped: the index is not one constant scalar")
+    axis = int(attr(node, "axis", 0)) % len(data_shape)
+    k = int(idx) % data_shape[axis]
+    base = (node.name or "gather").strip("/").replace("/", "_")
+    sl = ctx.fresh(f"{base}_slice")
+    nodes = [helper.make_node("Slice", [node.input[0], ctx.const(f"{base}_st", np.array([k], np.int64)),
+                                        ctx.const(f"{base}_en", np.array([k + 1], np.int64)),
+                                        ctx.const(f"{base}_ax", np.array([axis], np.int64))], [sl], name=sl),
+             helper.make_node("Squeeze", [sl, ctx.const(f"{base}_axes", np.array([axis], np.int64))], [node.output[0]],
+                              name=ctx.fresh(f"{base}_squeeze"))]
+    i = ctx.g.nodes.index(node)
+    ctx.g.nodes[i:i + 1] = nodes
+    return Change("gather-to-slice", node_label(node), True, f"index {k} of axis {axis}: Slice + Squeeze")
+
+
 # applied in this order, each to a fixed point
 RULES = {
+    "lstm-unroll": _lstm_unroll,
     "matmul-to-mul-conv": _matmul_to_mul_conv,
+    "gather-to-slice": _gather_to_slice,
     "fold-transposes": _fold_transposes,
 }
 
@@ -164,6 +291,7 @@ def rewrite(model: onnx.ModelProto, rules: list[str] | None = None,
     inferred = onnx.shape_inference.infer_shapes(model, strict_mode=False, data_prop=True)
     g = _Graph(inferred)
     _topo_sort(g)
+    fold_constants(g)  # shape arithmetic (an LSTM's zero initial state from Shape/Expand) -> constants
     ctx = _Context(g, static_shapes(inferred))
     changes: list[Change] = []
     for name in RULES:

@@ -287,6 +287,7 @@ class _Lowering:
         self._outputs()
         self._fuse_clamps()
         self._prune()
+        self._share_consts()
         return Program(self.tensors, self.steps, self.inputs, self.outputs, self.consts, self.rounding,
                        self.float_inputs, self.float_outputs, {"source": self.source})
 
@@ -887,6 +888,21 @@ class _Lowering:
                     continue
             keep.append(s)
         self.steps = keep
+
+    def _share_consts(self) -> None:
+        """Steps whose constants are equal arrays (an unrolled recurrence's weights, equal
+        lookup tables) refer to one copy: weights are counted, and emitted, once."""
+        first: dict[tuple, str] = {}
+        for st in self.steps:
+            for role, key in st.consts.items():
+                if key in self.tensors:  # a const operand tensor is referenced by name
+                    continue
+                arr = self.consts[key]
+                sig = (arr.dtype.str, arr.shape, arr.tobytes())
+                keep = first.setdefault(sig, key)
+                if keep != key:
+                    st.consts[role] = keep
+                    del self.consts[key]
 
     def _prune(self) -> None:
         """Drop steps nobody reads and tensors nobody references."""
