@@ -239,3 +239,79 @@ def test_lstm_model_lowers_fully_after_the_rewrite(tmp_path):
     assert report["summary"]["npu_mac_share"] == 1.0 and report["summary"]["unlowered_steps"] == 0
     # one copy of each recurrent weight matrix, not one per step
     assert report["memory"]["weights_bytes"] < 700_000
+
+
+def _gru_model(t=4, n_in=3, hid=5, direction="forward", lbr=1, init_state=None) -> onnx.ModelProto:
+    rng = np.random.default_rng(5)
+    inits = [numpy_helper.from_array(rng.standard_normal((1, 3 * hid, n_in)).astype(np.float32) * 0.5, "W"),
+             numpy_helper.from_array(rng.standard_normal((1, 3 * hid, hid)).astype(np.float32) * 0.5, "R"),
+             numpy_helper.from_array(rng.standard_normal((1, 6 * hid)).astype(np.float32) * 0.3, "B")]
+    inputs = [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, t, n_in])]
+    ins = ["xs", "W", "R", "B", "", ""]
+    nodes = [helper.make_node("Transpose", ["x"], ["xs"], perm=[1, 0, 2])]
+    if init_state == "const":
+        inits.append(numpy_helper.from_array(rng.standard_normal((1, 1, hid)).astype(np.float32), "h0"))
+        ins[5] = "h0"
+    elif init_state == "input":  # a stateful model: the previous call's hidden state comes in
+        inputs.append(helper.make_tensor_value_info("h_in", TensorProto.FLOAT, [1, 1, hid]))
+        nodes.append(helper.make_node("Relu", ["h_in"], ["h0"]))
+        ins[5] = "h0"
+    nodes.append(helper.make_node("GRU", ins, ["Y", "Y_h"], name="gru", hidden_size=hid, direction=direction,
+                                  linear_before_reset=lbr))
+    outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in ("Y", "Y_h")]
+    model = helper.make_model(helper.make_graph(nodes, "g", inputs, outs, inits), opset_imports=[helper.make_opsetid("", 17)])
+    return onnx.shape_inference.infer_shapes(model)
+
+
+@pytest.mark.parametrize("lbr", [0, 1])
+@pytest.mark.parametrize("init_state,direction", [(None, "forward"), ("const", "forward"), ("input", "forward"),
+                                                  ("const", "reverse"), (None, "reverse")])
+def test_gru_unrolls_with_the_same_outputs(lbr, init_state, direction):
+    model = _gru_model(lbr=lbr, init_state=init_state, direction=direction)
+    new, changes = rewrite(model)
+    assert [c.rule for c in changes if c.applied][:1] == ["gru-unroll"]
+    assert "GRU" not in {n.op_type for n in new.graph.node}
+    eq = equivalence(model, new)
+    assert all(v["relative"] < 1e-5 for v in eq.values()), eq
+
+
+def test_greater_then_cast_becomes_relu_of_sign():
+    a = helper.make_tensor_value_info("a", TensorProto.FLOAT, [1, 6])
+    b = helper.make_tensor_value_info("b", TensorProto.FLOAT, [1, 6])
+    nodes = [helper.make_node("Greater", ["a", "b"], ["g"], name="gt"),
+             helper.make_node("Cast", ["g"], ["out"], to=TensorProto.FLOAT)]
+    m = onnx.shape_inference.infer_shapes(helper.make_model(
+        helper.make_graph(nodes, "g", [a, b], [helper.make_tensor_value_info("out", TensorProto.FLOAT, None)]),
+        opset_imports=[helper.make_opsetid("", 17)]))
+    new, changes = rewrite(m)
+    assert [n.op_type for n in new.graph.node] == ["Sub", "Sign", "Relu"]
+    assert equivalence(m, new)["out"]["max_abs_diff"] == 0.0
+    from helpers import ort_run
+
+    x = np.array([[1.0, -2.0, 3.0, 0.5, 0.0, 7.0]], np.float32)
+    y = np.array([[1.0, -3.0, 2.0, 0.5, -0.0, 8.0]], np.float32)  # ties give 0, as Greater does
+    assert ort_run(new, {"a": x, "b": y})["out"].tolist() == [[0.0, 1.0, 1.0, 0.0, 0.0, 0.0]]
+
+
+@pytest.mark.slow
+def test_gru_policy_model_compiles_and_runs_bit_exact_after_the_rewrite(tmp_path):
+    """seed001_vsvio_mcu: GRUs with a recurrent state input (2, 1, 64), a Greater/Cast
+    gate and Gathers; rewritten, every node is int8 and the host firmware matches."""
+    from edgevio import fileio
+    from edgevio.commands.compile import compile_model
+    from edgevio.export import export
+    from edgevio.graph.rewrite import _random_feeds
+    from edgevio.quant.quantize import quantize
+    from edgevio.verify import verify_build
+
+    src, rewritten = tmp_path / "s1.onnx", tmp_path / "s1.rw.onnx"
+    export("seed001_vsvio_mcu", src)
+    res = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(rewritten)])
+    assert res.exit_code == 0, res.output
+    assert "gru-unroll" in res.output and "greater-to-sign" in res.output
+    fileio.write_npz(tmp_path / "cal.npz", _random_feeds(onnx.load(str(rewritten)), 16, 0))
+    report = quantize(rewritten, tmp_path / "cal.npz", tmp_path / "q.onnx", sqnr=False)
+    assert not report.get("float_nodes"), report.get("float_nodes")
+    compile_model(tmp_path / "q.onnx", "host", tmp_path / "b", n_vectors=3)  # random vectors for a (2, 1, 64) input
+    r = verify_build(tmp_path / "b")
+    assert r["ok"] and r["bytes_compared"] > 0

@@ -60,8 +60,10 @@ def check_regions(target: TargetProfile, weight_bytes: int, arena_bytes: int) ->
 
 def random_vectors(program: Program, n: int, seed: int) -> dict[str, np.ndarray]:
     """Uniform int8 over the full range: exercises saturation and every table entry."""
+    from edgevio.refint.interpreter import sample_shape
+
     rng = np.random.default_rng(seed)
-    return {name: rng.integers(-128, 128, size=(n,) + tuple(program.tensors[name].shape[1:]), dtype=np.int8)
+    return {name: rng.integers(-128, 128, size=(n,) + sample_shape(program.tensors[name].shape), dtype=np.int8)
             for name in program.inputs}
 
 

@@ -15,15 +15,19 @@ Rules:
   smaller side is first materialized by a Concat of copies. The cost is memory: P and the
   materialized operand have H*K*M*N elements each. In int8 each product is rounded before
   the sum, unlike an int32-accumulated MatMul: the quantizer's SQNR report measures it.
-- `lstm-unroll`: a one-direction LSTM of static length T (batch 1, constant weights and
-  initial states, default activations), which the NPU does not have and edgevio cannot
-  lower, becomes one 1x1 Conv projecting every step's input at once, then per step a Slice
-  of that projection, a Gemm of the previous hidden state, Split into the i, o, f, c gates,
-  Sigmoid x3, Tanh x2, Mul x3 and Add (ONNX's LSTM equations). Every MAC is then an NPU op;
+- `lstm-unroll`: a one-direction LSTM of static length T (batch 1, constant weights,
+  default activations; initial states constant or computed), which the NPU does not have
+  and edgevio cannot lower, becomes one 1x1 Conv projecting every step's input at once,
+  then per step a Slice of that projection, a Gemm of the previous hidden state, Split into
+  the i, o, f, c gates, Sigmoid x3, Tanh x2, Mul x3 and Add (ONNX's LSTM equations).
+  `gru-unroll` does the same for a GRU (gates z, r, h; both linear_before_reset forms;
+  h' = h~ + z (h - h~)). Every MAC is then an NPU op;
   the slices are data movement the profile leaves on the CPU, and each step costs the
   NPU's per-step overhead (measure with `edgevio check`). The lowering stores the shared
   recurrent weights once.
 - `gather-to-slice`: Gather of one constant index becomes Slice + Squeeze.
+- `greater-to-sign`: Cast(Greater(a, b), to float), a hard gate, becomes Relu(Sign(a - b)):
+  exact in float, and a Sub and two lookup tables in int8.
 - `fold-transposes`: Transpose of a Transpose (the first read by nothing else) becomes one
   Transpose, or nothing when the two cancel (as the Transpose feeding attention's Q K^T
   and the rule above's own do).
@@ -57,9 +61,10 @@ class Change:
 class _Context:
     """The graph being rewritten, its static shapes, and fresh-name bookkeeping."""
 
-    def __init__(self, g: _Graph, shapes: dict[str, tuple[int, ...]]):
+    def __init__(self, g: _Graph, shapes: dict[str, tuple[int, ...]], elem_types: dict[str, int]):
         self.g = g
         self.shapes = shapes
+        self.elem_types = elem_types
         self.names = {o for n in g.nodes for o in n.output} | set(g.inits) | {i.name for i in g.model.graph.input}
 
     def fresh(self, base: str) -> str:
@@ -159,95 +164,184 @@ def _fold_transposes(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     return Change(rule, label, True, f"perm {p1} then {p2}: one Transpose, perm {combined}")
 
 
-def _const_array(ctx: _Context, name: str) -> np.ndarray | None:
-    return None if not name else ctx.g.inits.get(name)
+class _Recurrent:
+    """What the LSTM and GRU unrolls share: the preconditions, a node builder, the input
+    projection of every step at once (a 1x1 Conv over time), per-step slices of it, and the
+    Y / Y_h outputs. `why` is the reason to skip, or None."""
+
+    def __init__(self, ctx: _Context, node: onnx.NodeProto, n_gates: int, activations: list[str], n_inputs: int):
+        self.ctx, self.node = ctx, node
+        ins = list(node.input) + [""] * (n_inputs - len(node.input))
+        self.x, w_name, r_name, b_name, seq_lens = ins[:5]
+        self.extra = ins[5:n_inputs]  # initial_h (and initial_c, peepholes for an LSTM)
+        sx = ctx.shapes.get(self.x)
+        direction = attr(node, "direction", b"forward")
+        self.direction = direction.decode() if isinstance(direction, bytes) else direction
+        acts = [a.decode() if isinstance(a, bytes) else a for a in attr(node, "activations", [])]
+        consts = [ctx.g.inits.get(n) for n in (w_name, r_name)]
+        self.why = None
+        if sx is None or len(sx) != 3:
+            self.why = "the input has no static (T, batch, input) shape"
+        elif sx[1] != 1:
+            self.why = f"batch {sx[1]} (batch 1 supported)"
+        elif self.direction not in ("forward", "reverse"):
+            self.why = f"direction {self.direction} (forward and reverse supported)"
+        elif int(attr(node, "layout", 0)) != 0 or attr(node, "clip") is not None:
+            self.why = "layout or clip set"
+        elif acts and [a.lower() for a in acts] != activations:
+            self.why = f"activations {acts} (the defaults supported)"
+        elif seq_lens:
+            self.why = "sequence_lens given"
+        elif any(c is None for c in consts) or (b_name and b_name not in ctx.g.inits):
+            self.why = "weights or bias computed at run time"
+        if self.why:
+            return
+        self.t_len, _, self.n_in = sx
+        self.w = consts[0][0].astype(np.float32)  # (gates*H, I)
+        self.r = consts[1][0].astype(np.float32)  # (gates*H, H)
+        self.hid = hid = self.r.shape[1]
+        self.b = ctx.g.inits[b_name][0].astype(np.float32) if b_name else np.zeros(2 * n_gates * hid, np.float32)
+        self.base = (node.name or node.op_type.lower()).strip("/").replace("/", "_")
+        self.nodes: list[onnx.NodeProto] = []
+        self.order = range(self.t_len) if self.direction == "forward" else range(self.t_len - 1, -1, -1)
+
+    def add(self, op, inputs, suffix, n_out=1, **attrs):
+        outs = [self.ctx.fresh(f"{self.base}_{suffix}" + (f"_{k}" if n_out > 1 else "")) for k in range(n_out)]
+        self.nodes.append(helper.make_node(op, inputs, outs, name=outs[0], **attrs))
+        return outs if n_out > 1 else outs[0]
+
+    def const(self, suffix, value):
+        return self.ctx.const(f"{self.base}_{suffix}", np.asarray(value))
+
+    def state(self, name: str) -> str | None:
+        """An initial state as a (1, H) tensor: None when absent or all zeros."""
+        if not name:
+            return None
+        if name in self.ctx.g.inits:
+            v = self.ctx.g.inits[name]
+            return None if not np.any(v) else self.const("state0", v.reshape(1, self.hid).astype(np.float32))
+        return self.add("Reshape", [name, self.const("shape", np.array([1, self.hid], np.int64))], "state0")
+
+    def project(self, bias: np.ndarray) -> str:
+        """Every step's input times W^T plus bias: (1, gates*H, T)."""
+        xt = self.add("Transpose", [self.x], "x_nct", perm=[1, 2, 0])
+        rows = self.w.shape[0]
+        return self.add("Conv", [xt, self.const("W", self.w.reshape(rows, self.n_in, 1)), self.const("B", bias.astype(np.float32))],
+                        "x_proj", kernel_shape=[1])
+
+    def step_input(self, xp: str, t: int) -> str:
+        g = self.add("Slice", [xp, self.const("st", np.array([t], np.int64)), self.const("en", np.array([t + 1], np.int64)),
+                               self.const("ax", np.array([2], np.int64))], f"t{t}_xp")
+        return self.add("Reshape", [g, self.const("shape", np.array([1, self.w.shape[0]], np.int64))], f"t{t}_xp2")
+
+    def finish(self, hs: dict[int, str], finals: list[tuple[str, str]]) -> None:
+        """Y from every step's h (if read), and each (output name, last state) as (1, 1, H)."""
+        y = self.node.output[0] if self.node.output else ""
+        if y:
+            shape4 = self.const("shape", np.array([1, 1, 1, self.hid], np.int64))
+            steps = [self.add("Reshape", [hs[t], shape4], f"t{t}_y") for t in range(self.t_len)]
+            self.nodes.append(helper.make_node("Concat", steps, [y], name=self.ctx.fresh(f"{self.base}_Y"), axis=0))
+        shape3 = self.const("shape", np.array([1, 1, self.hid], np.int64))
+        for out, value in finals:
+            if out:
+                self.nodes.append(helper.make_node("Reshape", [value, shape3], [out], name=self.ctx.fresh(f"{self.base}_{out[-3:]}")))
+        i = self.ctx.g.nodes.index(self.node)
+        self.ctx.g.nodes[i:i + 1] = self.nodes
 
 
 def _lstm_unroll(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     """A one-direction LSTM of static length T, batch 1, constant weights, becomes T steps of
-    Conv/Gemm, Split, Sigmoid, Tanh, Mul and Add (ONNX LSTM semantics, gates i, o, f, c)."""
+    Gemm, Split, Sigmoid, Tanh, Mul and Add after one input-projection Conv (ONNX's LSTM
+    equations, gates i, o, f, c)."""
     if node.op_type != "LSTM":
         return None
     rule, label = "lstm-unroll", node_label(node)
-    ins = list(node.input) + [""] * (8 - len(node.input))
-    x, w_name, r_name, b_name, seq_lens, h0_name, c0_name, p_name = ins[:8]
-    sx = ctx.shapes.get(x)
-    direction = attr(node, "direction", b"forward")
-    direction = direction.decode() if isinstance(direction, bytes) else direction
-    acts = [a.decode() if isinstance(a, bytes) else a for a in attr(node, "activations", [])]
-    why = None
-    if sx is None or len(sx) != 3:
-        why = "the input has no static (T, batch, input) shape"
-    elif sx[1] != 1:
-        why = f"batch {sx[1]} (batch 1 supported)"
-    elif direction not in ("forward", "reverse"):
-        why = f"direction {direction} (forward and reverse supported)"
-    elif int(attr(node, "layout", 0)) != 0 or attr(node, "clip") is not None or int(attr(node, "input_forget", 0)):
-        why = "layout, clip or input_forget set"
-    elif acts and [a.lower() for a in acts] != ["sigmoid", "tanh", "tanh"]:
-        why = f"activations {acts} (the default Sigmoid, Tanh, Tanh supported)"
-    elif seq_lens or p_name:
-        why = "sequence_lens or peepholes given"
-    elif any(_const_array(ctx, n) is None for n in (w_name, r_name)) or (b_name and _const_array(ctx, b_name) is None) \
-            or any(n and _const_array(ctx, n) is None for n in (h0_name, c0_name)):
-        why = "weights, bias or initial states computed at run time"
-    if why:
-        return Change(rule, label, False, f"skipped: {why}")
-    t_len, _, n_in = sx
-    w = _const_array(ctx, w_name)[0].astype(np.float32)   # (4H, I)
-    r = _const_array(ctx, r_name)[0].astype(np.float32)   # (4H, H)
-    hid = r.shape[1]
-    b = _const_array(ctx, b_name)[0].astype(np.float32) if b_name else np.zeros(8 * hid, np.float32)
-    h0 = _const_array(ctx, h0_name)
-    c0 = _const_array(ctx, c0_name)
-    h0 = None if h0 is None or not np.any(h0) else h0.reshape(1, hid).astype(np.float32)
-    c0 = None if c0 is None or not np.any(c0) else c0.reshape(1, hid).astype(np.float32)
-    base = (node.name or "lstm").strip("/").replace("/", "_")
-    nodes: list[onnx.NodeProto] = []
-
-    def add(op, inputs, suffix, n_out=1, **attrs):
-        outs = [ctx.fresh(f"{base}_{suffix}" + (f"_{k}" if n_out > 1 else "")) for k in range(n_out)]
-        nodes.append(helper.make_node(op, inputs, outs, name=outs[0], **attrs))
-        return outs if n_out > 1 else outs[0]
-
-    # the input projection of every step at once: a 1x1 Conv over time, (1, I, T) -> (1, 4H, T)
-    xt = add("Transpose", [x], "x_nct", perm=[1, 2, 0])
-    xp = add("Conv", [xt, ctx.const(f"{base}_W", w.reshape(4 * hid, n_in, 1)), ctx.const(f"{base}_B", b[:4 * hid] + b[4 * hid:])],
-             "x_proj", kernel_shape=[1])
-    r_t = ctx.const(f"{base}_R", r)
-    split = ctx.const(f"{base}_split", np.full(4, hid, dtype=np.int64))
-    h, c = (ctx.const(f"{base}_h0", h0) if h0 is not None else None), (ctx.const(f"{base}_c0", c0) if c0 is not None else None)
-    order = range(t_len) if direction == "forward" else range(t_len - 1, -1, -1)
+    rec = _Recurrent(ctx, node, 4, ["sigmoid", "tanh", "tanh"], 8)
+    h0_name, c0_name, p_name = rec.extra
+    if rec.why is None and (p_name or int(attr(node, "input_forget", 0))):
+        rec.why = "peepholes or input_forget given"
+    if rec.why:
+        return Change(rule, label, False, f"skipped: {rec.why}")
+    hid = rec.hid
+    xp = rec.project(rec.b[:4 * hid] + rec.b[4 * hid:])
+    r_t = rec.const("R", rec.r)
+    split = rec.const("split", np.full(4, hid, dtype=np.int64))
+    h, c = rec.state(h0_name), rec.state(c0_name)
     hs: dict[int, str] = {}
-    for t in order:
+    for t in rec.order:
         s = f"t{t}"
-        g = add("Slice", [xp, ctx.const(f"{base}_st", np.array([t], np.int64)), ctx.const(f"{base}_en", np.array([t + 1], np.int64)),
-                          ctx.const(f"{base}_ax", np.array([2], np.int64))], f"{s}_xp")
-        g = add("Reshape", [g, ctx.const(f"{base}_shape", np.array([1, 4 * hid], np.int64))], f"{s}_xp2")
+        g = rec.step_input(xp, t)
         if h is not None:
-            g = add("Add", [g, add("Gemm", [h, r_t], f"{s}_hr", transB=1)], f"{s}_gates")
-        gi, go, gf, gc = add("Split", [g, split], f"{s}_gate", n_out=4, axis=1)
-        i_t, o_t, f_t = (add("Sigmoid", [v], f"{s}_{k}") for v, k in ((gi, "i"), (go, "o"), (gf, "f")))
-        cand = add("Tanh", [gc], f"{s}_cand")
-        ic = add("Mul", [i_t, cand], f"{s}_ic")
-        c = ic if c is None else add("Add", [add("Mul", [f_t, c], f"{s}_fc"), ic], f"{s}_c")
-        h = add("Mul", [o_t, add("Tanh", [c], f"{s}_tanh_c")], f"{s}_h")
+            g = rec.add("Add", [g, rec.add("Gemm", [h, r_t], f"{s}_hr", transB=1)], f"{s}_gates")
+        gi, go, gf, gc = rec.add("Split", [g, split], f"{s}_gate", n_out=4, axis=1)
+        i_t, o_t, f_t = (rec.add("Sigmoid", [v], f"{s}_{k}") for v, k in ((gi, "i"), (go, "o"), (gf, "f")))
+        ic = rec.add("Mul", [i_t, rec.add("Tanh", [gc], f"{s}_cand")], f"{s}_ic")
+        c = ic if c is None else rec.add("Add", [rec.add("Mul", [f_t, c], f"{s}_fc"), ic], f"{s}_c")
+        h = rec.add("Mul", [o_t, rec.add("Tanh", [c], f"{s}_tanh_c")], f"{s}_h")
         hs[t] = h
     outs = list(node.output) + [""] * (3 - len(node.output))
-    y, y_h, y_c = outs[:3]
-    shape4 = ctx.const(f"{base}_shape", np.array([1, 1, 1, hid], np.int64))
-    if y:
-        steps = [add("Reshape", [hs[t], shape4], f"t{t}_y") for t in range(t_len)]
-        nodes.append(helper.make_node("Concat", steps, [y], name=ctx.fresh(f"{base}_Y"), axis=0))
-    shape3 = ctx.const(f"{base}_shape", np.array([1, 1, hid], np.int64))
-    if y_h:
-        nodes.append(helper.make_node("Reshape", [h, shape3], [y_h], name=ctx.fresh(f"{base}_Y_h")))
-    if y_c:
-        nodes.append(helper.make_node("Reshape", [c, shape3], [y_c], name=ctx.fresh(f"{base}_Y_c")))
-    i = ctx.g.nodes.index(node)
-    ctx.g.nodes[i:i + 1] = nodes
-    return Change(rule, label, True, f"{direction}, T={t_len}, hidden {hid}: {len(nodes)} nodes "
+    rec.finish(hs, [(outs[1], h), (outs[2], c)])
+    return Change(rule, label, True, f"{rec.direction}, T={rec.t_len}, hidden {hid}: {len(rec.nodes)} nodes "
                   f"(one input-projection Conv, then per step Gemm, Split, Sigmoid x3, Tanh x2, Mul x3, Add)")
+
+
+def _gru_unroll(ctx: _Context, node: onnx.NodeProto) -> Change | None:
+    """A one-direction GRU of static length T, batch 1, constant weights (initial state
+    constant or computed), becomes T steps of Gemm, Split, Sigmoid x2, Tanh, Mul, Sub and
+    Add after one input-projection Conv (ONNX's GRU equations, gates z, r, h; both
+    linear_before_reset forms)."""
+    if node.op_type != "GRU":
+        return None
+    rule, label = "gru-unroll", node_label(node)
+    rec = _Recurrent(ctx, node, 3, ["sigmoid", "tanh"], 6)
+    if rec.why:
+        return Change(rule, label, False, f"skipped: {rec.why}")
+    hid = rec.hid
+    lbr = int(attr(node, "linear_before_reset", 0))
+    wb, rb = rec.b[:3 * hid], rec.b[3 * hid:]
+    # linear_before_reset: h~ = tanh(x Wh + r * (h Rh + Rbh)), so Rb rides with h's Gemm;
+    # otherwise h~ = tanh(x Wh + (r * h) Rh + Rbh), and all of Rb goes in the projection
+    xp = rec.project(wb if lbr else wb + rb)
+    split2 = rec.const("split", np.full(2, hid, dtype=np.int64))
+    split3 = rec.const("split", np.full(3, hid, dtype=np.int64))
+    r_zr, r_h = rec.const("R_zr", rec.r[:2 * hid]), rec.const("R_h", rec.r[2 * hid:])
+    one = rec.const("one", np.ones((1, 1), np.float32))
+    h = rec.state(rec.extra[0])
+    hs: dict[int, str] = {}
+    for t in rec.order:
+        s = f"t{t}"
+        x_z, x_r, x_h = rec.add("Split", [rec.step_input(xp, t), split3], f"{s}_x", n_out=3, axis=1)
+        if h is None:  # zero state: the h terms are the recurrent biases alone (or nothing)
+            if lbr:
+                x_z = rec.add("Add", [x_z, rec.const("Rb_z", rb[None, :hid])], f"{s}_zb")
+                x_r = rec.add("Add", [x_r, rec.const("Rb_r", rb[None, hid:2 * hid])], f"{s}_rb")
+            z = rec.add("Sigmoid", [x_z], f"{s}_z")
+            if lbr:
+                r = rec.add("Sigmoid", [x_r], f"{s}_r")
+                x_h = rec.add("Add", [x_h, rec.add("Mul", [r, rec.const("Rb_h", rb[None, 2 * hid:])], f"{s}_rh")], f"{s}_hpre")
+            cand = rec.add("Tanh", [x_h], f"{s}_cand")
+            h = rec.add("Mul", [rec.add("Sub", [one, z], f"{s}_1mz"), cand], f"{s}_h")
+        else:
+            if lbr:
+                hr_z, hr_r, hr_h = rec.add("Split", [rec.add("Gemm", [h, rec.const("R", rec.r), rec.const("Rb", rb)],
+                                                             f"{s}_hr", transB=1), split3], f"{s}_hr", n_out=3, axis=1)
+            else:
+                hr_z, hr_r = rec.add("Split", [rec.add("Gemm", [h, r_zr], f"{s}_hzr", transB=1), split2], f"{s}_hr", n_out=2, axis=1)
+            z = rec.add("Sigmoid", [rec.add("Add", [x_z, hr_z], f"{s}_zpre")], f"{s}_z")
+            r = rec.add("Sigmoid", [rec.add("Add", [x_r, hr_r], f"{s}_rpre")], f"{s}_r")
+            if lbr:
+                rh = rec.add("Mul", [r, hr_h], f"{s}_rh")
+            else:
+                rh = rec.add("Gemm", [rec.add("Mul", [r, h], f"{s}_rxh"), r_h], f"{s}_rh", transB=1)
+            cand = rec.add("Tanh", [rec.add("Add", [x_h, rh], f"{s}_hpre")], f"{s}_cand")
+            # h' = (1 - z) * h~ + z * h = h~ + z * (h - h~)
+            h = rec.add("Add", [cand, rec.add("Mul", [z, rec.add("Sub", [h, cand], f"{s}_dh")], f"{s}_zdh")], f"{s}_h")
+        hs[t] = h
+    outs = list(node.output) + [""] * (2 - len(node.output))
+    rec.finish(hs, [(outs[1], h)])
+    return Change(rule, label, True, f"{rec.direction}, T={rec.t_len}, hidden {hid}, linear_before_reset={lbr}: "
+                  f"{len(rec.nodes)} nodes (one input-projection Conv, then per step Gemm, Split, Sigmoid x2, Tanh, "
+                  "Mul, Sub, Add)")
 
 
 def _gather_to_slice(ctx: _Context, node: onnx.NodeProto) -> Change | None:
@@ -272,11 +366,36 @@ def _gather_to_slice(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     return Change("gather-to-slice", node_label(node), True, f"index {k} of axis {axis}: Slice + Squeeze")
 
 
+def _greater_to_sign(ctx: _Context, node: onnx.NodeProto) -> Change | None:
+    """Cast(Greater(a, b), to float) is Relu(Sign(a - b)) exactly (IEEE a > b iff a - b > 0):
+    a subtraction and two lookup tables the NPU runs, where a comparison and a cast are not."""
+    if node.op_type != "Cast" or int(attr(node, "to", 0)) != onnx.TensorProto.FLOAT:
+        return None
+    greater = ctx.g.producer(node.input[0])
+    if greater is None or greater.op_type != "Greater" or len(ctx.g.consumers(greater.output[0])) != 1 \
+            or greater.output[0] in ctx.g.outputs:
+        return None
+    if any(onnx.TensorProto.FLOAT != ctx.elem_types.get(i, onnx.TensorProto.FLOAT) for i in greater.input):
+        return Change("greater-to-sign", node_label(greater), False, "skipped: operands are not float")
+    base = (greater.name or "greater").strip("/").replace("/", "_")
+    diff, sign = ctx.fresh(f"{base}_diff"), ctx.fresh(f"{base}_sign")
+    nodes = [helper.make_node("Sub", list(greater.input), [diff], name=diff),
+             helper.make_node("Sign", [diff], [sign], name=sign),
+             helper.make_node("Relu", [sign], [node.output[0]], name=ctx.fresh(f"{base}_step"))]
+    ctx.g.nodes.remove(greater)
+    i = ctx.g.nodes.index(node)
+    ctx.g.nodes[i:i + 1] = nodes
+    return Change("greater-to-sign", f"{node_label(greater)} + {node_label(node)}", True,
+                  "Cast(Greater(a, b)) -> Relu(Sign(a - b))")
+
+
 # applied in this order, each to a fixed point
 RULES = {
     "lstm-unroll": _lstm_unroll,
+    "gru-unroll": _gru_unroll,
     "matmul-to-mul-conv": _matmul_to_mul_conv,
     "gather-to-slice": _gather_to_slice,
+    "greater-to-sign": _greater_to_sign,
     "fold-transposes": _fold_transposes,
 }
 
@@ -292,7 +411,8 @@ def rewrite(model: onnx.ModelProto, rules: list[str] | None = None,
     g = _Graph(inferred)
     _topo_sort(g)
     fold_constants(g)  # shape arithmetic (an LSTM's zero initial state from Shape/Expand) -> constants
-    ctx = _Context(g, static_shapes(inferred))
+    typed = list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)
+    ctx = _Context(g, static_shapes(inferred), {vi.name: vi.type.tensor_type.elem_type for vi in typed})
     changes: list[Change] = []
     for name in RULES:
         if name not in chosen:
@@ -338,16 +458,18 @@ def dynamic_matmuls(model: onnx.ModelProto) -> list[str]:
 
 
 def _random_feeds(model: onnx.ModelProto, samples: int, seed: int) -> dict[str, np.ndarray]:
+    """Standard-normal samples of every input, in the samples-first layout (calibrate.sample_shape)."""
     from edgevio.onnxutil import graph_inputs
+    from edgevio.quant.calibrate import sample_shape
 
-    shapes = static_shapes(model)
     rng = np.random.default_rng(seed)
     feeds = {}
     for vi in graph_inputs(model):
-        shape = shapes.get(vi.name)
-        if shape is None:
-            raise UserError(f"input {vi.name!r} has no static shape; export with static shapes (batch 1).")
-        feeds[vi.name] = rng.standard_normal((samples,) + tuple(shape[1:])).astype(np.float32)
+        try:
+            shape = sample_shape(vi)
+        except UserError:
+            raise UserError(f"input {vi.name!r} has no static shape; export with static shapes (batch 1).") from None
+        feeds[vi.name] = rng.standard_normal((samples,) + tuple(shape)).astype(np.float32)
     return feeds
 
 

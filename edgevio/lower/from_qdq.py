@@ -69,6 +69,7 @@ UNARY_FUNCS = {
     "Exp": lambda x, n: np.exp(x),
     "Neg": lambda x, n: -x,
     "Abs": lambda x, n: np.abs(x),
+    "Sign": lambda x, n: np.sign(x),
     "Gelu": lambda x, n: _gelu(x),
 }
 RESHAPE_OPS = {"Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Dropout"}

@@ -23,7 +23,7 @@ from edgevio.errors import UserError
 from edgevio.onnxutil import attr, attr_str, graph_inputs, node_label
 
 ELEMENTWISE_UNARY = {"Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid", "Sigmoid", "Tanh", "Elu", "Gelu",
-                     "Softplus", "Exp", "Neg", "Abs"}
+                     "Softplus", "Exp", "Neg", "Abs", "Sign"}
 SAME_QPARAMS = {"MaxPool", "GlobalMaxPool", "ReduceMax", "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Transpose",
                 "Slice", "Split", "Pad", "Identity"}
 BINARY = {"Add", "Sub", "Mul"}

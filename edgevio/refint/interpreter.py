@@ -38,6 +38,14 @@ def is_batch_vectorizable(prog: Program) -> bool:
     return _compiled(prog).vectorizable
 
 
+def sample_shape(shape) -> tuple[int, ...]:
+    """One sample of a tensor in a samples-first array: without its leading batch of 1, or
+    whole when its first dimension is something else (a recurrent state (2, 1, H)), as
+    quant.calibrate.sample_shape does for model inputs."""
+    shape = tuple(shape)
+    return shape[1:] if shape[:1] == (1,) else shape
+
+
 def _runtime_shape(shape: tuple[int, ...], n: int | None) -> tuple[int, ...]:
     return shape if n is None else (n,) + tuple(shape[1:])
 
@@ -172,8 +180,8 @@ def check_inputs(prog: Program, inputs: dict[str, np.ndarray]) -> int:
         want = prog.tensors[name].shape
         if arr.dtype != np.int8:
             raise UserError(f"input {name!r} has dtype {arr.dtype}, expected int8.")
-        if tuple(arr.shape[1:]) != tuple(want[1:]):
-            raise UserError(f"input {name!r} has per-sample shape {tuple(arr.shape[1:])}, expected {tuple(want[1:])}.")
+        if tuple(arr.shape[1:]) != sample_shape(want):
+            raise UserError(f"input {name!r} has per-sample shape {tuple(arr.shape[1:])}, expected {sample_shape(want)}.")
         counts.add(arr.shape[0])
     if len(counts) != 1:
         raise UserError(f"inputs disagree on the number of samples: {sorted(counts)}.")
@@ -270,8 +278,8 @@ def quantize_inputs(prog: Program, float_inputs: dict[str, np.ndarray]) -> dict[
             raise UserError(f"model input {fname!r} is missing from the inputs (got {sorted(float_inputs)}).")
         t = prog.tensors[qname]
         x = np.asarray(float_inputs[fname], dtype=np.float32)
-        if tuple(x.shape[1:]) != tuple(t.shape[1:]):
-            raise UserError(f"model input {fname!r} has per-sample shape {tuple(x.shape[1:])}, expected {tuple(t.shape[1:])}.")
+        if tuple(x.shape[1:]) != sample_shape(t.shape):
+            raise UserError(f"model input {fname!r} has per-sample shape {tuple(x.shape[1:])}, expected {sample_shape(t.shape)}.")
         q = np.rint(x / np.float32(t.scale)) + t.zero_point
         out[qname] = np.clip(q, -128, 127).astype(np.int8)
     return out
