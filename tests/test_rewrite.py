@@ -234,6 +234,9 @@ def test_lstm_model_lowers_fully_after_the_rewrite(tmp_path):
     fileio.write_npz(tmp_path / "cal.npz", {"imu": np.random.default_rng(0).standard_normal((16,) + shape[1:]).astype(np.float32)})
     quantize(rewritten, tmp_path / "cal.npz", tmp_path / "q.onnx", sqnr=False)
     prog = lower_qdq(tmp_path / "q.onnx")
+    from edgevio.refint.interpreter import is_batch_vectorizable
+
+    assert is_batch_vectorizable(prog)  # stack-batch-first: no tensor has time on the batch axis
     report = check(prog, targets.load("stm32n6-npu"))
     assert {s["op"] for s in report["steps"] if s["unit"] == "cpu"} == {"slice"}
     assert report["summary"]["npu_mac_share"] == 1.0 and report["summary"]["unlowered_steps"] == 0
@@ -315,3 +318,22 @@ def test_gru_policy_model_compiles_and_runs_bit_exact_after_the_rewrite(tmp_path
     compile_model(tmp_path / "q.onnx", "host", tmp_path / "b", n_vectors=3)  # random vectors for a (2, 1, 64) input
     r = verify_build(tmp_path / "b")
     assert r["ok"] and r["bytes_compared"] > 0
+
+
+def test_stacked_outputs_read_batch_first_become_one_concat():
+    """LSTM -> Squeeze(axis 1) -> Transpose(1, 0, 2), as torch exports batch_first: after the
+    unroll no tensor has time on the first axis."""
+    model = _lstm_model(outputs=("Y",))
+    g = model.graph
+    g.initializer.append(numpy_helper.from_array(np.array([1], dtype=np.int64), "sq_axes"))
+    g.node.extend([helper.make_node("Squeeze", ["Y", "sq_axes"], ["Ys"]),
+                   helper.make_node("Transpose", ["Ys"], ["out"], perm=[1, 0, 2])])
+    del g.output[:]
+    g.output.append(helper.make_tensor_value_info("out", TensorProto.FLOAT, None))
+    model = onnx.shape_inference.infer_shapes(model)
+    new, changes = rewrite(model)
+    assert "stack-batch-first" in [c.rule for c in changes if c.applied]
+    shapes = static_shapes(new)
+    acts = {o: shapes[o] for n in new.graph.node for o in n.output}
+    assert all(s[0] == 1 for s in acts.values()), {k: s for k, s in acts.items() if s[0] != 1}
+    assert equivalence(model, new)["out"]["relative"] < 1e-5

@@ -28,6 +28,10 @@ Rules:
 - `gather-to-slice`: Gather of one constant index becomes Slice + Squeeze.
 - `greater-to-sign`: Cast(Greater(a, b), to float), a hard gate, becomes Relu(Sign(a - b)):
   exact in float, and a Sub and two lookup tables in int8.
+- `stack-batch-first`: an unrolled recurrence's outputs stacked on the time axis, then
+  squeezed and transposed batch-first (as torch exports `batch_first` RNNs and stacked
+  layers read them), become one Concat along the axis time ends up on: no tensor keeps
+  time on the batch axis, so the reference interpreter runs all samples at once.
 - `fold-transposes`: Transpose of a Transpose (the first read by nothing else) becomes one
   Transpose, or nothing when the two cancel (as the Transpose feeding attention's Q K^T
   and the rule above's own do).
@@ -389,6 +393,54 @@ def _greater_to_sign(ctx: _Context, node: onnx.NodeProto) -> Change | None:
                   "Cast(Greater(a, b)) -> Relu(Sign(a - b))")
 
 
+def _stack_batch_first(ctx: _Context, node: onnx.NodeProto) -> Change | None:
+    """Transpose(Squeeze(Concat(h_t as (1, 1, 1, H), axis 0), axes [1])), an unrolled
+    recurrence's Y read batch-first, becomes one Concat of the h_t along the axis time ends
+    up on: the same values, and no tensor with time on the batch axis (which would make the
+    reference interpreter run sample by sample)."""
+    if node.op_type != "Transpose":
+        return None
+    g = ctx.g
+    sq = g.producer(node.input[0])
+    if sq is None or sq.op_type != "Squeeze" or len(g.consumers(sq.output[0])) != 1 or sq.output[0] in g.outputs:
+        return None
+    axes = list(np.asarray(g.inits.get(sq.input[1], [])).ravel()) if len(sq.input) > 1 else list(attr(sq, "axes", []))
+    cat = g.producer(sq.input[0])
+    if axes != [1] or cat is None or cat.op_type != "Concat" or int(attr(cat, "axis", 0)) != 0 \
+            or len(g.consumers(cat.output[0])) != 1 or cat.output[0] in g.outputs:
+        return None
+    parts = [g.producer(i) for i in cat.input]
+    hid = None
+    for part in parts:
+        if part is None or part.op_type != "Reshape" or part.input[1] not in g.inits or len(g.consumers(part.output[0])) != 1:
+            return None
+        shape = [int(v) for v in np.asarray(g.inits[part.input[1]]).ravel()]
+        if shape[:3] != [1, 1, 1] or len(shape) != 4 or hid not in (None, shape[3]):
+            return None
+        hid = shape[3]
+    perm = list(attr(node, "perm", [2, 1, 0]))
+    t_len = len(parts)
+    squeezed = [t_len, 1, hid]
+    out_shape = [squeezed[k] for k in perm]
+    axis = perm.index(0)
+    part_shape = list(out_shape)
+    part_shape[axis] = 1
+    base = (node.name or "stack").strip("/").replace("/", "_")
+    shape_const = ctx.const(f"{base}_shape", np.array(part_shape, np.int64))
+    new_parts = []
+    for part in parts:
+        g.nodes.remove(part)
+        out = ctx.fresh(f"{part.output[0]}_b")
+        new_parts.append(helper.make_node("Reshape", [part.input[0], shape_const], [out], name=out))
+    i = g.nodes.index(node)
+    g.nodes[i:i + 1] = new_parts + [helper.make_node("Concat", [p.output[0] for p in new_parts], [node.output[0]],
+                                                     name=ctx.fresh(f"{base}_stack"), axis=axis)]
+    g.nodes.remove(sq)
+    g.nodes.remove(cat)
+    return Change("stack-batch-first", f"{node_label(cat)} + {node_label(sq)} + {node_label(node)}", True,
+                  f"{t_len} steps stacked on axis {axis} of {tuple(out_shape)} directly")
+
+
 # applied in this order, each to a fixed point
 RULES = {
     "lstm-unroll": _lstm_unroll,
@@ -396,6 +448,7 @@ RULES = {
     "matmul-to-mul-conv": _matmul_to_mul_conv,
     "gather-to-slice": _gather_to_slice,
     "greater-to-sign": _greater_to_sign,
+    "stack-batch-first": _stack_batch_first,
     "fold-transposes": _fold_transposes,
 }
 
