@@ -156,7 +156,7 @@ def test_softmax_attention_model_runs_all_integer_after_the_rewrite(tmp_path):
 
 
 def _lstm_model(t=5, n_in=3, hid=4, direction="forward", with_bias=True, init_state=None, batch=1,
-                outputs=("Y", "Y_h", "Y_c")) -> onnx.ModelProto:
+                outputs=("Y", "Y_h", "Y_c"), opset=17) -> onnx.ModelProto:
     rng = np.random.default_rng(3)
     dirs = 2 if direction == "bidirectional" else 1
     inits = [numpy_helper.from_array(rng.standard_normal((dirs, 4 * hid, n_in)).astype(np.float32) * 0.5, "W"),
@@ -172,7 +172,7 @@ def _lstm_model(t=5, n_in=3, hid=4, direction="forward", with_bias=True, init_st
     nodes = [helper.make_node("Transpose", ["x"], ["xs"], perm=[1, 0, 2]),
              helper.make_node("LSTM", ins, list(outputs), name="lstm", hidden_size=hid, direction=direction)]
     outs = [helper.make_tensor_value_info(o, TensorProto.FLOAT, None) for o in outputs if o]
-    model = helper.make_model(helper.make_graph(nodes, "g", [x], outs, inits), opset_imports=[helper.make_opsetid("", 17)])
+    model = helper.make_model(helper.make_graph(nodes, "g", [x], outs, inits), opset_imports=[helper.make_opsetid("", opset)])
     return onnx.shape_inference.infer_shapes(model)
 
 
@@ -337,3 +337,11 @@ def test_stacked_outputs_read_batch_first_become_one_concat():
     acts = {o: shapes[o] for n in new.graph.node for o in n.output}
     assert all(s[0] == 1 for s in acts.values()), {k: s for k, s in acts.items() if s[0] != 1}
     assert equivalence(model, new)["out"]["relative"] < 1e-5
+
+
+def test_an_older_opset_is_converted_first():
+    old = _lstm_model(opset=11)
+    new, changes = rewrite(old)
+    assert changes[0].rule == "opset" and "from opset 11 to 13" in changes[0].detail
+    assert "LSTM" not in {n.op_type for n in new.graph.node}
+    assert all(v["relative"] < 1e-5 for v in equivalence(old, new).values())

@@ -47,6 +47,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 import onnx
+import onnx.version_converter
 from onnx import helper
 
 from edgevio.errors import UserError
@@ -441,6 +442,8 @@ def _stack_batch_first(ctx: _Context, node: onnx.NodeProto) -> Change | None:
                   f"{t_len} steps stacked on axis {axis} of {tuple(out_shape)} directly")
 
 
+MIN_OPSET = 13
+
 # applied in this order, each to a fixed point
 RULES = {
     "lstm-unroll": _lstm_unroll,
@@ -460,13 +463,21 @@ def rewrite(model: onnx.ModelProto, rules: list[str] | None = None,
     unknown = [r for r in chosen if r not in RULES]
     if unknown:
         raise UserError(f"unknown rewrite rule {unknown[0]!r} (known: {', '.join(RULES)}).")
+    changes: list[Change] = []
+    opset = next((o.version for o in model.opset_import if o.domain in ("", "ai.onnx")), 0)
+    if opset < MIN_OPSET:  # the rules emit opset-13 forms (Split, Squeeze and Slice take tensor inputs)
+        try:
+            model = onnx.version_converter.convert_version(model, MIN_OPSET)
+        except Exception as exc:
+            raise UserError(f"{source} has opset {opset}; the rewrites need opset {MIN_OPSET} or newer and "
+                            f"onnx could not convert it ({str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__}).") from None
+        changes.append(Change("opset", source, True, f"converted from opset {opset} to {MIN_OPSET} first"))
     inferred = onnx.shape_inference.infer_shapes(model, strict_mode=False, data_prop=True)
     g = _Graph(inferred)
     _topo_sort(g)
     fold_constants(g)  # shape arithmetic (an LSTM's zero initial state from Shape/Expand) -> constants
     typed = list(inferred.graph.value_info) + list(inferred.graph.input) + list(inferred.graph.output)
     ctx = _Context(g, static_shapes(inferred), {vi.name: vi.type.tensor_type.elem_type for vi in typed})
-    changes: list[Change] = []
     for name in RULES:
         if name not in chosen:
             continue
