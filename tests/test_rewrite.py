@@ -345,3 +345,37 @@ def test_an_older_opset_is_converted_first():
     assert changes[0].rule == "opset" and "from opset 11 to 13" in changes[0].detail
     assert "LSTM" not in {n.op_type for n in new.graph.node}
     assert all(v["relative"] < 1e-5 for v in equivalence(old, new).values())
+
+
+@pytest.mark.parametrize("case", ["part_is_output", "duplicate_part"])
+def test_stack_batch_first_leaves_parts_it_cannot_remove(case):
+    hid, t_len = 4, 3
+    nodes, inputs, parts = [], [], []
+    for t in range(t_len):
+        inputs.append(helper.make_tensor_value_info(f"h{t}", TensorProto.FLOAT, [1, hid]))
+        nodes.append(helper.make_node("Reshape", [f"h{t}", "s4"], [f"r{t}"]))
+        parts.append(f"r{t}")
+    if case == "duplicate_part":
+        parts = [parts[0]] + parts
+    nodes += [helper.make_node("Concat", parts, ["cat"], axis=0), helper.make_node("Squeeze", ["cat", "ax1"], ["sq"]),
+              helper.make_node("Transpose", ["sq"], ["y"], perm=[1, 0, 2])]
+    outs = [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)]
+    if case == "part_is_output":
+        outs.append(helper.make_tensor_value_info("r0", TensorProto.FLOAT, None))
+    inits = [numpy_helper.from_array(np.array([1, 1, 1, hid], np.int64), "s4"), numpy_helper.from_array(np.array([1], np.int64), "ax1")]
+    m = onnx.shape_inference.infer_shapes(helper.make_model(helper.make_graph(nodes, "g", inputs, outs, inits),
+                                                            opset_imports=[helper.make_opsetid("", 17)]))
+    new, changes = rewrite(m, ["stack-batch-first"])
+    assert changes == []
+    assert all(v["max_abs_diff"] == 0.0 for v in equivalence(m, new).values())
+
+
+def test_equivalence_counts_a_nan_where_the_other_model_has_a_number():
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4])
+    out = [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)]
+    ident = helper.make_model(helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g", [x], out),
+                              opset_imports=[helper.make_opsetid("", 17)])
+    nan = helper.make_model(helper.make_graph([helper.make_node("Sqrt", ["x"], ["y"])], "g", [x], out),
+                            opset_imports=[helper.make_opsetid("", 17)])
+    assert equivalence(ident, nan)["y"]["relative"] == float("inf")  # random inputs: some negative
+    assert equivalence(nan, nan)["y"]["relative"] == 0.0  # NaN where both have NaN is agreement

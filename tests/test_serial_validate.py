@@ -186,3 +186,31 @@ def test_serial_harness_in_qemu_matches_the_reference_byte_for_byte(build, tmp_p
     assert r["device_info"]["steps"] > 0 and r["timing"]["instructions_per_inference"] > 1000
     # CRC-32 on the device is zlib's: the harness checked every request's
     assert zlib.crc32(b"123456789") == 0xCBF43926
+
+
+def test_a_failing_port_is_one_sentence_not_a_traceback():
+    class WriteTimesOut:
+        baudrate = 115200
+        write_timeout = 1.0
+
+        def write(self, data):
+            raise serial.SerialTimeoutException("Write timeout")
+
+        def read(self, n):
+            return b""
+
+    class Unplugged(WriteTimesOut):
+        def write(self, data):
+            return len(data)
+
+        def read(self, n):
+            raise serial.SerialException("device reports readiness to read but returned no data")
+
+    with pytest.raises(SerialError, match="the serial link failed \\(Write timeout\\)"):
+        Link(WriteTimesOut(), "/dev/ttyACM0", 1.0).run(b"\0" * 1000, 10)
+    with pytest.raises(SerialError, match="the serial link failed"):
+        Link(Unplugged(), "/dev/ttyACM0", 1.0).info()
+    port = WriteTimesOut()
+    with pytest.raises(SerialError):
+        Link(port, "tty", 1.0).run(b"\0" * 150_528, 10)  # 150 KB at 115200 baud: ~13 s on the line
+    assert port.write_timeout > 13

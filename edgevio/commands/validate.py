@@ -16,7 +16,8 @@ from edgevio.errors import CheckFailed
               help="Run the serial harness in QEMU mps3-an547, UART0 on a loopback socket.")
 @click.option("--inputs", type=click.Path(dir_okay=False), default=None,
               help="Test inputs (.npz, calibration format) instead of the build's own vectors.")
-@click.option("--baud", default=115200, show_default=True, type=click.IntRange(min=1200), help="Baud rate.")
+@click.option("--baud", default=921600, show_default=True, type=click.IntRange(min=1200),
+              help="Baud rate (the STM32N6570-DK harness's USART1 runs at 921600; ignored by --sim qemu).")
 @click.option("--timeout", default=10.0, show_default=True, type=click.FloatRange(min=0.1),
               help="Seconds to wait for each reply.")
 @click.option("--quit/--no-quit", "quit_after", default=None,

@@ -27,7 +27,8 @@ Rules:
   recurrent weights once.
 - `gather-to-slice`: Gather of one constant index becomes Slice + Squeeze.
 - `greater-to-sign`: Cast(Greater(a, b), to float), a hard gate, becomes Relu(Sign(a - b)):
-  exact in float, and a Sub and two lookup tables in int8.
+  exact for finite operands (every int8 tensor; not for inf - inf or NaN), and a Sub and
+  two lookup tables in int8.
 - `stack-batch-first`: an unrolled recurrence's outputs stacked on the time axis, then
   squeezed and transposed batch-first (as torch exports `batch_first` RNNs and stacked
   layers read them), become one Concat along the axis time ends up on: no tensor keeps
@@ -372,7 +373,8 @@ def _gather_to_slice(ctx: _Context, node: onnx.NodeProto) -> Change | None:
 
 
 def _greater_to_sign(ctx: _Context, node: onnx.NodeProto) -> Change | None:
-    """Cast(Greater(a, b), to float) is Relu(Sign(a - b)) exactly (IEEE a > b iff a - b > 0):
+    """Cast(Greater(a, b), to float) is Relu(Sign(a - b)) for finite a, b (IEEE a > b iff
+    a - b > 0; int8 tensors are always finite, but inf - inf is NaN where Greater gives 0):
     a subtraction and two lookup tables the NPU runs, where a comparison and a cast are not."""
     if node.op_type != "Cast" or int(attr(node, "to", 0)) != onnx.TensorProto.FLOAT:
         return None
@@ -382,6 +384,8 @@ def _greater_to_sign(ctx: _Context, node: onnx.NodeProto) -> Change | None:
         return None
     if any(onnx.TensorProto.FLOAT != ctx.elem_types.get(i, onnx.TensorProto.FLOAT) for i in greater.input):
         return Change("greater-to-sign", node_label(greater), False, "skipped: operands are not float")
+    if any(i in ctx.g.inits and not np.all(np.isfinite(ctx.g.inits[i])) for i in greater.input):
+        return Change("greater-to-sign", node_label(greater), False, "skipped: a constant operand is not finite")
     base = (greater.name or "greater").strip("/").replace("/", "_")
     diff, sign = ctx.fresh(f"{base}_diff"), ctx.fresh(f"{base}_sign")
     nodes = [helper.make_node("Sub", list(greater.input), [diff], name=diff),
@@ -410,10 +414,13 @@ def _stack_batch_first(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     if axes != [1] or cat is None or cat.op_type != "Concat" or int(attr(cat, "axis", 0)) != 0 \
             or len(g.consumers(cat.output[0])) != 1 or cat.output[0] in g.outputs:
         return None
+    if len(set(cat.input)) != len(cat.input):
+        return None
     parts = [g.producer(i) for i in cat.input]
     hid = None
     for part in parts:
-        if part is None or part.op_type != "Reshape" or part.input[1] not in g.inits or len(g.consumers(part.output[0])) != 1:
+        if part is None or part.op_type != "Reshape" or part.input[1] not in g.inits \
+                or len(g.consumers(part.output[0])) != 1 or part.output[0] in g.outputs:
             return None
         shape = [int(v) for v in np.asarray(g.inits[part.input[1]]).ravel()]
         if shape[:3] != [1, 1, 1] or len(shape) != 4 or hid not in (None, shape[3]):
@@ -546,8 +553,12 @@ def equivalence(before: onnx.ModelProto, after: onnx.ModelProto, samples: int = 
     ref, got = run_onnxruntime(before, feeds), run_onnxruntime(after, feeds)
     out = {}
     for k, r in ref.items():
-        diff = float(np.max(np.abs(r.astype(np.float64) - got[k].astype(np.float64)))) if r.size else 0.0
-        scale = float(np.max(np.abs(r))) if r.size else 0.0
+        a, b = r.astype(np.float64), got[k].astype(np.float64)
+        both = np.isfinite(a) & np.isfinite(b)
+        # a NaN or inf where the other model has something else is a difference, not a pass
+        odd = ~both & ~((np.isnan(a) & np.isnan(b)) | (a == b))
+        diff = float("inf") if odd.any() else (float(np.max(np.abs(a - b)[both])) if both.any() else 0.0)
+        scale = float(np.max(np.abs(a[np.isfinite(a)]))) if np.isfinite(a).any() else 0.0
         out[k] = {"max_abs_diff": diff, "max_abs_output": scale, "relative": diff / scale if scale else diff}
     return out
 

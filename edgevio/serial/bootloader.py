@@ -45,8 +45,11 @@ class Bootloader:
             if time.monotonic() > deadline:
                 raise SerialError(f"{self.name}: the bootloader sent no {what} within "
                                   f"{self.timeout if timeout is None else timeout:g} s (is the board in bootloader mode?).")
-            buf += self.port.read(n - len(buf))
+            buf += protocol.guarded(self.name, self.port.read, n - len(buf))
         return bytes(buf)
+
+    def _write(self, data: bytes) -> None:
+        protocol.guarded(self.name, self.port.write, data)
 
     def _ack(self, what: str, timeout: float | None = None) -> None:
         b = self._read(1, f"answer to {what}", timeout)[0]
@@ -58,14 +61,14 @@ class Bootloader:
     def _command(self, cmd: int, what: str) -> None:
         if self.commands and cmd not in self.commands:
             raise SerialError(f"{self.name}: the bootloader does not offer {what} (command 0x{cmd:02x}).")
-        self.port.write(bytes([cmd, cmd ^ 0xFF]))
+        self._write(bytes([cmd, cmd ^ 0xFF]))
         self._ack(what)
 
     def sync(self, attempts: int = 3) -> None:
         """Autobaud: 0x7F until ACK (or NACK: already synchronized)."""
         for _ in range(attempts):
-            self.port.reset_input_buffer()
-            self.port.write(bytes([SYNC]))
+            protocol.guarded(self.name, self.port.reset_input_buffer)
+            self._write(bytes([SYNC]))
             try:
                 b = self._read(1, "answer to the 0x7F sync byte", timeout=min(self.timeout, 1.0))[0]
             except SerialError:
@@ -95,9 +98,9 @@ class Bootloader:
         while n > 0:
             k = min(n, BLOCK)
             self._command(CMD_READ, f"Read Memory at 0x{addr:08x}")
-            self.port.write(_address(addr))
+            self._write(_address(addr))
             self._ack(f"the read address 0x{addr:08x}")
-            self.port.write(bytes([k - 1, (k - 1) ^ 0xFF]))
+            self._write(bytes([k - 1, (k - 1) ^ 0xFF]))
             self._ack(f"a {k}-byte read")
             out += self._read(k, f"{k} bytes read at 0x{addr:08x}")
             addr, n = addr + k, n - k
@@ -109,10 +112,10 @@ class Bootloader:
             block += b"\xff" * (-len(block) % 4)
             a = addr + off
             self._command(CMD_WRITE, f"Write Memory at 0x{a:08x}")
-            self.port.write(_address(a))
+            self._write(_address(a))
             self._ack(f"the write address 0x{a:08x}")
             head = bytes([len(block) - 1])
-            self.port.write(head + block + bytes([_xor(head + block)]))
+            self._write(head + block + bytes([_xor(head + block)]))
             self._ack(f"the {len(block)} bytes written at 0x{a:08x}")
 
     def erase(self, pages: list[int] | None = None) -> None:
@@ -121,15 +124,15 @@ class Bootloader:
             raise SerialError(f"{self.name}: the bootloader has no Extended Erase (0x44); edgevio supports that one only.")
         self._command(CMD_EXT_ERASE, "Extended Erase")
         if pages is None:
-            self.port.write(b"\xff\xff\x00")
+            self._write(b"\xff\xff\x00")
         else:
             body = (len(pages) - 1).to_bytes(2, "big") + b"".join(p.to_bytes(2, "big") for p in pages)
-            self.port.write(body + bytes([_xor(body)]))
+            self._write(body + bytes([_xor(body)]))
         self._ack("the erase", timeout=max(self.timeout, 30.0))
 
     def go(self, addr: int) -> None:
         self._command(CMD_GO, "Go")
-        self.port.write(_address(addr))
+        self._write(_address(addr))
         self._ack(f"Go to 0x{addr:08x}")
 
 

@@ -53,6 +53,22 @@ class DeviceInfo:
         return cls(sizes[:n_in], sizes[n_in:], steps, arena, hz)
 
 
+def transfer_seconds(port, n_bytes: int) -> float:
+    """Time the line needs for n_bytes at the port's baud rate (10 bits a byte), doubled."""
+    baud = getattr(port, "baudrate", None) or 115200
+    return 2.0 * 10 * n_bytes / baud
+
+
+def guarded(name: str, call, *args):
+    """A pyserial call whose failure (a write timeout, a vanished USB device) is one sentence."""
+    import serial
+
+    try:
+        return call(*args)
+    except (serial.SerialException, OSError) as exc:
+        raise SerialError(f"{name}: the serial link failed ({exc}).") from None
+
+
 class Link:
     """Requests and replies over an open pyserial port (any object with read/write)."""
 
@@ -65,13 +81,21 @@ class Link:
             if time.monotonic() > deadline:
                 raise SerialError(f"{self.name}: no complete {what} within {self.timeout:g} s "
                                   f"(got {len(buf)} of {n} bytes); is the serial harness running there?")
-            chunk = self.port.read(n - len(buf))
+            chunk = guarded(self.name, self.port.read, n - len(buf))
             if chunk:
                 buf += chunk
         return bytes(buf)
 
-    def read_frame(self, timeout: float | None = None) -> tuple[bytes, bytes]:
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
+    def write(self, data: bytes) -> None:
+        """Bounded by --timeout plus the time the bytes take on the line."""
+        if hasattr(self.port, "write_timeout"):
+            self.port.write_timeout = self.timeout + transfer_seconds(self.port, len(data))
+        guarded(self.name, self.port.write, data)
+
+    def read_frame(self, timeout: float | None = None, expect_bytes: int = 0) -> tuple[bytes, bytes]:
+        """The next frame; the wait is the timeout plus the line time of `expect_bytes`."""
+        deadline = time.monotonic() + (self.timeout if timeout is None else timeout) \
+            + transfer_seconds(self.port, expect_bytes)
         prev = b""
         while True:  # skip anything before the sync bytes (boot messages, line noise)
             b = self._read_exact(1, deadline, "reply")
@@ -88,9 +112,12 @@ class Link:
             raise SerialError(f"{self.name}: a reply failed its CRC check (the line is corrupt or the baud rate is wrong).")
         return kind, payload
 
-    def request(self, kind: bytes, payload: bytes, expect: bytes, timeout: float | None = None) -> bytes:
-        self.port.write(encode(kind, payload))
-        got, body = self.read_frame(timeout)
+    def request(self, kind: bytes, payload: bytes, expect: bytes, timeout: float | None = None,
+                reply_bytes: int = 0) -> bytes:
+        frame = encode(kind, payload)
+        self.write(frame)
+        # the device reads the whole request before it answers
+        got, body = self.read_frame(timeout, len(frame) + reply_bytes)
         if got == b"e":
             code = body[0] if body else -1
             raise SerialError(f"{self.name}: the device refused the request (code {code}: "
@@ -104,7 +131,7 @@ class Link:
 
     def run(self, inputs: bytes, n_outputs: int) -> tuple[bytes, int]:
         """One inference: (output bytes, device ticks)."""
-        body = self.request(b"R", inputs, b"r")
+        body = self.request(b"R", inputs, b"r", reply_bytes=8 + n_outputs)
         if len(body) != 8 + n_outputs:
             raise SerialError(f"{self.name}: the device returned {len(body) - 8} output bytes, expected {n_outputs}.")
         hi, lo = struct.unpack_from("<II", body)

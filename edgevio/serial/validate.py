@@ -49,7 +49,7 @@ def _device(build_dir: Path, port: str | None, sim: str | None, baud: int, timeo
 
 
 def validate_build(build_dir: str | Path, port: str | None = None, sim: str | None = None,
-                   inputs_path: str | Path | None = None, baud: int = 115200, timeout: float = 10.0,
+                   inputs_path: str | Path | None = None, baud: int = 921600, timeout: float = 10.0,
                    quit_after: bool | None = None) -> dict[str, Any]:
     """Validate over `port` (a device, pty or URL) or `sim="qemu"`. Returns the report."""
     from edgevio.verify import load_build
