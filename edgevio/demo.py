@@ -145,6 +145,8 @@ def main(argv: list[str]) -> int:
     else:
         print("\n(skipping the Cortex-M55 run: install gcc-arm-none-eabi libnewlib-arm-none-eabi qemu-system-arm)")
 
+    sh(edgevio("report", build, "-o", build / "report.md"), log)
+
     q = json.loads((build / "quantize.json").read_text())
     print("\n== edgevio demo summary ==")
     print(f"model {MODEL}: int8 output SQNR on calibration {q['output_sqnr_db'][out_name]:.1f} dB, "
