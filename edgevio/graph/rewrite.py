@@ -11,8 +11,8 @@ Rules:
       out[h, m, n] = sum_k A[h, m, k] B[h, k, n]
       P[h*K + k, m, n] = A[h, m, k] * B[h, k, n]       (1, H*K, M, N)
       out = Conv(P, ones(H, K, 1, 1), group=H)          (1, H, M, N)
-  The NPU broadcasts one Mul operand only (target_profiles/stm32n6-npu.toml), so the
-  smaller side is first materialized by a Concat of copies. The cost is memory: P and the
+  The NPU broadcasts one Mul operand only (target_profiles/stm32n6-npu.toml), so B is
+  first materialized by a Concat of M copies (contiguous rows). The cost is memory: P and the
   materialized operand have H*K*M*N elements each. In int8 each product is rounded before
   the sum, unlike an int32-accumulated MatMul: the quantizer's SQNR report measures it.
 - `lstm-unroll`: a one-direction LSTM of static length T (batch 1, constant weights,
@@ -122,12 +122,11 @@ def _matmul_to_mul_conv(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     ap = add("Reshape", [at, shape(1, h * k, m, 1)], "a")
     # B (.., K, N) -> (1, H*K, 1, N)
     bp = add("Reshape", [b, shape(1, h * k, 1, n)], "b")
-    # one Mul operand full size: the NPU broadcasts one side only
+    # one Mul operand full size: the NPU broadcasts one side only. B's copies go along
+    # axis 2, in contiguous rows of N (A's would interleave single elements along axis 3:
+    # measured on the M55, 27 against 8 instructions an element for the same bytes)
     if m > 1 and n > 1:
-        if n <= m:
-            ap = add("Concat", [ap] * n, "a_full", axis=3)
-        else:
-            bp = add("Concat", [bp] * m, "b_full", axis=2)
+        bp = add("Concat", [bp] * m, "b_full", axis=2)
     prod = add("Mul", [ap, bp], "products")
     ones = ctx.const(f"{base}_ones", np.ones((h, k, 1, 1), dtype=np.float32))
     summed = add("Conv", [prod, ones], "sum", group=h, kernel_shape=[1, 1])
