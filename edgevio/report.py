@@ -35,6 +35,14 @@ def kind_of(data: Any) -> str | None:
     return next((k for k, test in KINDS if test(data)), None)
 
 
+# fields that differ between two copies of one report (compile --json adds them to build.json)
+_INCIDENTAL = {"compile_seconds", "out", "seconds"}
+
+
+def _same(a: dict, b: dict) -> bool:
+    return {k: v for k, v in a.items() if k not in _INCIDENTAL} == {k: v for k, v in b.items() if k not in _INCIDENTAL}
+
+
 def collect(paths: list[str | Path]) -> dict[str, list[tuple[str, dict]]]:
     """Reports by kind, each as (file name, contents), in file-name order. A directory
     contributes every report among its *.json files (and its fw/build.json-style
@@ -61,7 +69,7 @@ def collect(paths: list[str | Path]) -> dict[str, list[tuple[str, dict]]]:
                     raise UserError(f"report input {f} is not a report of an edgevio command.")
                 continue
             name = str(f.relative_to(p)) if not explicit else f.name
-            if any(data == seen for _, seen in found[kind]):
+            if any(_same(data, seen) for _, seen in found[kind]):
                 continue  # the same report twice (compile --json and the build's build.json)
             found[kind].append((name, data))
     if not any(found.values()):
