@@ -89,6 +89,33 @@ class _Context:
         return name in self.g.inits
 
 
+class _Builder:
+    """The nodes that replace `node`, named after it: add() appends one and returns its
+    output name(s) (or writes `out`, an existing tensor name), const() adds an initializer,
+    commit() puts the new nodes where the node was."""
+
+    def __init__(self, ctx: _Context, node: onnx.NodeProto, default: str, name_from: onnx.NodeProto | None = None):
+        self.ctx, self.node = ctx, node
+        self.base = ((name_from or node).name or default).strip("/").replace("/", "_")
+        self.nodes: list[onnx.NodeProto] = []
+
+    def add(self, op, inputs, suffix, n_out=1, out: str | None = None, **attrs):
+        if out is not None:
+            outs = [out]
+        else:
+            outs = [self.ctx.fresh(f"{self.base}_{suffix}" + (f"_{k}" if n_out > 1 else "")) for k in range(n_out)]
+        name = outs[0] if out is None else self.ctx.fresh(f"{self.base}_{suffix}")
+        self.nodes.append(helper.make_node(op, inputs, outs, name=name, **attrs))
+        return outs if n_out > 1 else outs[0]
+
+    def const(self, suffix, value):
+        return self.ctx.const(f"{self.base}_{suffix}", np.asarray(value))
+
+    def commit(self) -> None:
+        i = self.ctx.g.nodes.index(self.node)
+        self.ctx.g.nodes[i:i + 1] = self.nodes
+
+
 def _matmul_to_mul_conv(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     if node.op_type != "MatMul" or any(ctx.is_const(i) for i in node.input):
         return None  # a constant operand is a fully connected layer: quantize handles it
@@ -105,35 +132,27 @@ def _matmul_to_mul_conv(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     if k != k2 or math.prod(lead_a) != math.prod(lead_b) or (lead_a and lead_b and lead_a != lead_b):
         return Change(rule, label, False, f"skipped: leading dimensions {sa} x {sb} broadcast (not supported)")
     h = math.prod(lead_a) if lead_a else math.prod(lead_b)
-    base = (node.name or "matmul").strip("/").replace("/", "_")
-    nodes = []
-
-    def add(op, inputs, suffix, **attrs):
-        out = ctx.fresh(f"{base}_{suffix}")
-        nodes.append(helper.make_node(op, inputs, [out], name=out, **attrs))
-        return out
+    b_ = _Builder(ctx, node, "matmul")
 
     def shape(*dims):
-        return ctx.const(f"{base}_shape", np.array(dims, dtype=np.int64))
+        return b_.const("shape", np.array(dims, dtype=np.int64))
 
     # A (.., M, K) -> (1, H, M, K) -> (1, H, K, M) -> (1, H*K, M, 1)
-    a4 = a if tuple(sa) == (1, h, m, k) else add("Reshape", [a, shape(1, h, m, k)], "a4")
-    at = add("Transpose", [a4], "at", perm=[0, 1, 3, 2])
-    ap = add("Reshape", [at, shape(1, h * k, m, 1)], "a")
+    a4 = a if tuple(sa) == (1, h, m, k) else b_.add("Reshape", [a, shape(1, h, m, k)], "a4")
+    at = b_.add("Transpose", [a4], "at", perm=[0, 1, 3, 2])
+    ap = b_.add("Reshape", [at, shape(1, h * k, m, 1)], "a")
     # B (.., K, N) -> (1, H*K, 1, N)
-    bp = add("Reshape", [b, shape(1, h * k, 1, n)], "b")
+    bp = b_.add("Reshape", [b, shape(1, h * k, 1, n)], "b")
     # one Mul operand full size: the NPU broadcasts one side only. B's copies go along
     # axis 2, in contiguous rows of N (A's would interleave single elements along axis 3:
     # measured on the M55, 27 against 8 instructions an element for the same bytes)
     if m > 1 and n > 1:
-        bp = add("Concat", [bp] * m, "b_full", axis=2)
-    prod = add("Mul", [ap, bp], "products")
-    ones = ctx.const(f"{base}_ones", np.ones((h, k, 1, 1), dtype=np.float32))
-    summed = add("Conv", [prod, ones], "sum", group=h, kernel_shape=[1, 1])
-    nodes.append(helper.make_node("Reshape", [summed, shape(*sy)], [y], name=ctx.fresh(f"{base}_out")))
-    i = ctx.g.nodes.index(node)
-    ctx.g.nodes[i:i + 1] = nodes
-    ctx.shapes.update({prod: (1, h * k, m, n), summed: (1, h, m, n)})
+        bp = b_.add("Concat", [bp] * m, "b_full", axis=2)
+    prod = b_.add("Mul", [ap, bp], "products")
+    summed = b_.add("Conv", [prod, b_.const("ones", np.ones((h, k, 1, 1), dtype=np.float32))], "sum",
+                    group=h, kernel_shape=[1, 1])
+    b_.add("Reshape", [summed, shape(*sy)], "out", out=y)
+    b_.commit()
     return Change(rule, label, True,
                   f"{tuple(sa)} x {tuple(sb)}: Mul of (1, {h * k}, {m}, {n}) products, grouped 1x1 Conv "
                   f"(group {h}) summing {k} each; {h * k * m * n} elements per intermediate")
@@ -169,13 +188,13 @@ def _fold_transposes(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     return Change(rule, label, True, f"perm {p1} then {p2}: one Transpose, perm {combined}")
 
 
-class _Recurrent:
+class _Recurrent(_Builder):
     """What the LSTM and GRU unrolls share: the preconditions, a node builder, the input
     projection of every step at once (a 1x1 Conv over time), per-step slices of it, and the
     Y / Y_h outputs. `why` is the reason to skip, or None."""
 
     def __init__(self, ctx: _Context, node: onnx.NodeProto, n_gates: int, activations: list[str], n_inputs: int):
-        self.ctx, self.node = ctx, node
+        super().__init__(ctx, node, node.op_type.lower())
         ins = list(node.input) + [""] * (n_inputs - len(node.input))
         self.x, w_name, r_name, b_name, seq_lens = ins[:5]
         self.extra = ins[5:n_inputs]  # initial_h (and initial_c, peepholes for an LSTM)
@@ -206,17 +225,7 @@ class _Recurrent:
         self.r = consts[1][0].astype(np.float32)  # (gates*H, H)
         self.hid = hid = self.r.shape[1]
         self.b = ctx.g.inits[b_name][0].astype(np.float32) if b_name else np.zeros(2 * n_gates * hid, np.float32)
-        self.base = (node.name or node.op_type.lower()).strip("/").replace("/", "_")
-        self.nodes: list[onnx.NodeProto] = []
         self.order = range(self.t_len) if self.direction == "forward" else range(self.t_len - 1, -1, -1)
-
-    def add(self, op, inputs, suffix, n_out=1, **attrs):
-        outs = [self.ctx.fresh(f"{self.base}_{suffix}" + (f"_{k}" if n_out > 1 else "")) for k in range(n_out)]
-        self.nodes.append(helper.make_node(op, inputs, outs, name=outs[0], **attrs))
-        return outs if n_out > 1 else outs[0]
-
-    def const(self, suffix, value):
-        return self.ctx.const(f"{self.base}_{suffix}", np.asarray(value))
 
     def state(self, name: str) -> str | None:
         """An initial state as a (1, H) tensor: None when absent or all zeros."""
@@ -245,13 +254,12 @@ class _Recurrent:
         if y:
             shape4 = self.const("shape", np.array([1, 1, 1, self.hid], np.int64))
             steps = [self.add("Reshape", [hs[t], shape4], f"t{t}_y") for t in range(self.t_len)]
-            self.nodes.append(helper.make_node("Concat", steps, [y], name=self.ctx.fresh(f"{self.base}_Y"), axis=0))
+            self.add("Concat", steps, "Y", out=y, axis=0)
         shape3 = self.const("shape", np.array([1, 1, self.hid], np.int64))
         for out, value in finals:
             if out:
-                self.nodes.append(helper.make_node("Reshape", [value, shape3], [out], name=self.ctx.fresh(f"{self.base}_{out[-3:]}")))
-        i = self.ctx.g.nodes.index(self.node)
-        self.ctx.g.nodes[i:i + 1] = self.nodes
+                self.add("Reshape", [value, shape3], out[-3:], out=out)
+        self.commit()
 
 
 def _lstm_unroll(ctx: _Context, node: onnx.NodeProto) -> Change | None:
@@ -359,15 +367,11 @@ def _gather_to_slice(ctx: _Context, node: onnx.NodeProto) -> Change | None:
         return Change("gather-to-slice", node_label(node), False, "skipped: the index is not one constant scalar")
     axis = int(attr(node, "axis", 0)) % len(data_shape)
     k = int(idx) % data_shape[axis]
-    base = (node.name or "gather").strip("/").replace("/", "_")
-    sl = ctx.fresh(f"{base}_slice")
-    nodes = [helper.make_node("Slice", [node.input[0], ctx.const(f"{base}_st", np.array([k], np.int64)),
-                                        ctx.const(f"{base}_en", np.array([k + 1], np.int64)),
-                                        ctx.const(f"{base}_ax", np.array([axis], np.int64))], [sl], name=sl),
-             helper.make_node("Squeeze", [sl, ctx.const(f"{base}_axes", np.array([axis], np.int64))], [node.output[0]],
-                              name=ctx.fresh(f"{base}_squeeze"))]
-    i = ctx.g.nodes.index(node)
-    ctx.g.nodes[i:i + 1] = nodes
+    b_ = _Builder(ctx, node, "gather")
+    sl = b_.add("Slice", [node.input[0], b_.const("st", np.array([k], np.int64)), b_.const("en", np.array([k + 1], np.int64)),
+                          b_.const("ax", np.array([axis], np.int64))], "slice")
+    b_.add("Squeeze", [sl, b_.const("axes", np.array([axis], np.int64))], "squeeze", out=node.output[0])
+    b_.commit()
     return Change("gather-to-slice", node_label(node), True, f"index {k} of axis {axis}: Slice + Squeeze")
 
 
@@ -385,14 +389,11 @@ def _greater_to_sign(ctx: _Context, node: onnx.NodeProto) -> Change | None:
         return Change("greater-to-sign", node_label(greater), False, "skipped: operands are not float")
     if any(i in ctx.g.inits and not np.all(np.isfinite(ctx.g.inits[i])) for i in greater.input):
         return Change("greater-to-sign", node_label(greater), False, "skipped: a constant operand is not finite")
-    base = (greater.name or "greater").strip("/").replace("/", "_")
-    diff, sign = ctx.fresh(f"{base}_diff"), ctx.fresh(f"{base}_sign")
-    nodes = [helper.make_node("Sub", list(greater.input), [diff], name=diff),
-             helper.make_node("Sign", [diff], [sign], name=sign),
-             helper.make_node("Relu", [sign], [node.output[0]], name=ctx.fresh(f"{base}_step"))]
+    b_ = _Builder(ctx, node, "greater", name_from=greater)
+    sign = b_.add("Sign", [b_.add("Sub", list(greater.input), "diff")], "sign")
+    b_.add("Relu", [sign], "step", out=node.output[0])
     ctx.g.nodes.remove(greater)
-    i = ctx.g.nodes.index(node)
-    ctx.g.nodes[i:i + 1] = nodes
+    b_.commit()
     return Change("greater-to-sign", f"{node_label(greater)} + {node_label(node)}", True,
                   "Cast(Greater(a, b)) -> Relu(Sign(a - b))")
 
@@ -432,16 +433,13 @@ def _stack_batch_first(ctx: _Context, node: onnx.NodeProto) -> Change | None:
     axis = perm.index(0)
     part_shape = list(out_shape)
     part_shape[axis] = 1
-    base = (node.name or "stack").strip("/").replace("/", "_")
-    shape_const = ctx.const(f"{base}_shape", np.array(part_shape, np.int64))
-    new_parts = []
+    b_ = _Builder(ctx, node, "stack")
+    shape_const = b_.const("shape", np.array(part_shape, np.int64))
     for part in parts:
         g.nodes.remove(part)
-        out = ctx.fresh(f"{part.output[0]}_b")
-        new_parts.append(helper.make_node("Reshape", [part.input[0], shape_const], [out], name=out))
-    i = g.nodes.index(node)
-    g.nodes[i:i + 1] = new_parts + [helper.make_node("Concat", [p.output[0] for p in new_parts], [node.output[0]],
-                                                     name=ctx.fresh(f"{base}_stack"), axis=axis)]
+    steps = [b_.add("Reshape", [part.input[0], shape_const], f"t{t}") for t, part in enumerate(parts)]
+    b_.add("Concat", steps, "stack", out=node.output[0], axis=axis)
+    b_.commit()
     g.nodes.remove(sq)
     g.nodes.remove(cat)
     return Change("stack-batch-first", f"{node_label(cat)} + {node_label(sq)} + {node_label(node)}", True,
