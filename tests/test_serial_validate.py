@@ -9,7 +9,6 @@ import os
 import struct
 import threading
 import time
-import zlib
 
 import numpy as np
 import pytest
@@ -184,8 +183,29 @@ def test_serial_harness_in_qemu_matches_the_reference_byte_for_byte(build, tmp_p
     r = json.loads((tmp_path / "r.json").read_text())
     assert r["ok"] and r["bytes_differing"] == 0 and r["vectors"] == 12
     assert r["device_info"]["steps"] > 0 and r["timing"]["instructions_per_inference"] > 1000
-    # CRC-32 on the device is zlib's: the harness checked every request's
-    assert zlib.crc32(b"123456789") == 0xCBF43926
+
+
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_the_harness_firmware_refuses_corrupt_and_unknown_frames(build):
+    """The C harness's own checks: a request whose CRC (zlib's CRC-32) is wrong, or whose
+    type it does not know, gets an 'e' reply, and the harness keeps serving."""
+    from edgevio.serial.qemu_link import serial_harness
+    from edgevio.sim import make
+
+    make.build(build, "m55-serial")
+    with serial_harness(build / "fw_m55_serial.elf", timeout=10) as (ser, url):
+        link = Link(ser, url, timeout=10)
+        sizes = link.info().inputs
+        frame = bytearray(encode(b"R", bytes(sum(sizes))))
+        frame[-1] ^= 0x01
+        link.write(bytes(frame))
+        kind, body = link.read_frame()
+        assert kind == b"e" and body[1:] == b"CRC mismatch"
+        with pytest.raises(SerialError, match="refused the request \\(code 4: unknown request type\\)"):
+            link.request(b"X", b"", b"x")
+        assert link.info().inputs == sizes  # still serving
+        link.quit()
 
 
 def test_a_failing_port_is_one_sentence_not_a_traceback():

@@ -87,8 +87,8 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
                 compared += w.shape[1]
                 if d and first_bad is None:
                     first_bad = v
-        if sim == "qemu" if quit_after is None else quit_after:
-            link.quit()  # the harness returns from main: QEMU exits
+        if (sim == "qemu") if quit_after is None else quit_after:
+            link.quit()  # the harness returns from main (QEMU then exits); a board's keeps serving
     per = float(np.mean(ticks)) if ticks else 0.0
     timing: dict[str, Any] = {"ticks_per_inference": per, "tick_hz": info.tick_hz}
     if sim == "qemu":
