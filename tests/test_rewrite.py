@@ -379,3 +379,23 @@ def test_equivalence_counts_a_nan_where_the_other_model_has_a_number():
                             opset_imports=[helper.make_opsetid("", 17)])
     assert equivalence(ident, nan)["y"]["relative"] == float("inf")  # random inputs: some negative
     assert equivalence(nan, nan)["y"]["relative"] == 0.0  # NaN where both have NaN is agreement
+
+
+def test_models_the_check_cannot_run_are_one_sentence(tmp_path):
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4])
+    dynamic = helper.make_model(helper.make_graph(
+        [helper.make_node("Relu", ["x"], ["y"])], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, ["N", 4])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, ["N", 4])]), opset_imports=[helper.make_opsetid("", 17)])
+    custom = helper.make_model(helper.make_graph(
+        [helper.make_node("Foo", ["x"], ["y"], domain="my")], "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4])],
+        [y]), opset_imports=[helper.make_opsetid("", 17), helper.make_opsetid("my", 1)])
+    for model, message in ((dynamic, "has a dynamic or missing dimension"), (custom, "onnxruntime cannot run the model")):
+        src = tmp_path / "m.onnx"
+        onnx.save(model, str(src))
+        res = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(tmp_path / "out.onnx")])
+        assert res.exit_code == 2, res.output
+        assert message in res.output and len(res.output.strip().splitlines()) == 1
+        assert not (tmp_path / "out.onnx").exists()
+        ok = CliRunner().invoke(main, ["rewrite", str(src), "-o", str(tmp_path / "out.onnx"), "--no-verify"])
+        assert ok.exit_code == 0, ok.output
+        (tmp_path / "out.onnx").unlink()

@@ -536,7 +536,10 @@ def _random_feeds(model: onnx.ModelProto, samples: int, seed: int) -> dict[str, 
         try:
             shape = sample_shape(vi)
         except UserError:
-            raise UserError(f"input {vi.name!r} has no static shape; export with static shapes (batch 1).") from None
+            shape = (0,)
+        if 0 in shape:
+            raise UserError(f"input {vi.name!r} has a dynamic or missing dimension: the onnxruntime check needs static "
+                            "shapes (export with batch 1), or pass --no-verify.")
         feeds[vi.name] = rng.standard_normal((samples,) + tuple(shape)).astype(np.float32)
     return feeds
 
@@ -547,7 +550,14 @@ def equivalence(before: onnx.ModelProto, after: onnx.ModelProto, samples: int = 
     from edgevio.infer import run_onnxruntime
 
     feeds = _random_feeds(before, samples, seed)
-    ref, got = run_onnxruntime(before, feeds), run_onnxruntime(after, feeds)
+    try:
+        ref, got = run_onnxruntime(before, feeds), run_onnxruntime(after, feeds)
+    except UserError:
+        raise
+    except Exception as exc:  # a custom op, or an op onnxruntime's CPU provider lacks
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else exc.__class__.__name__
+        raise UserError(f"onnxruntime cannot run the model for the equivalence check ({first}); pass --no-verify "
+                        "to skip it.") from None
     out = {}
     for k, r in ref.items():
         a, b = r.astype(np.float64), got[k].astype(np.float64)
