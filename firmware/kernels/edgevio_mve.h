@@ -61,6 +61,15 @@ static inline ev_requant_n ev_requant_n_init(int32_t m, int32_t s, int32_t y_zp,
     return r;
 }
 
+/* clamp(requant(x) + y_zp, lo, hi) per lane with r's scalar-register constants. */
+static inline int32x4_t ev_out_double_n(int32x4_t x, const ev_requant_n *r)
+{
+    const int32x4_t v = vqrdmulhq_n_s32(vqshlq_r_s32(x, r->left), r->m);
+    const int32x4_t fixup = vandq_s32(vshrq_n_s32(v, 31), r->neg_fix);
+    const int32x4_t y = vqaddq_n_s32(vrshlq_n_s32(vqaddq_s32(v, fixup), r->right), r->y_zp);
+    return vminq_s32(vmaxq_s32(y, r->lo), r->hi);
+}
+
 /* Byte fill and copy, 16 lanes per step, the tail predicated (the conv kernels' padded
  * scratch planes; short runs, so inline rather than a call into ev_move.c). */
 static inline void ev_fill_mve(int32_t count, int8_t value, int8_t *y)
@@ -89,14 +98,6 @@ static inline void ev_copy_mve(int32_t count, const int8_t *x, int8_t *y)
     }
 }
 
-static inline int32x4_t ev_out_double_n(int32x4_t x, const ev_requant_n *r)
-{
-    const int32x4_t v = vqrdmulhq_n_s32(vqshlq_r_s32(x, r->left), r->m);
-    const int32x4_t fixup = vandq_s32(vshrq_n_s32(v, 31), r->neg_fix);
-    const int32x4_t y = vqaddq_n_s32(vrshlq_n_s32(vqaddq_s32(v, fixup), r->right), r->y_zp);
-    return vminq_s32(vmaxq_s32(y, r->lo), r->hi);
-}
-
 /* ---- One multiplier and shift for every lane (eltwise, requantize, concat, pools) ----
  * The same operations as ev_requant_double_mve with the multiplier and the left shift in
  * scalar registers (VQRDMULH Qd, Qn, Rm; VQSHL Qda, Rm). ev_rdhm_rshift_mve_n is the part
@@ -115,20 +116,6 @@ static inline int32x4_t ev_rdhm_rshift_pos_mve_n(int32x4_t xl, int32_t m, int32x
 {
     const int32x4_t v = vqrdmulhq_n_s32(xl, m);
     return vrshlq_s32(vqaddq_s32(v, vshrq_n_s32(v, 31)), right);
-}
-
-/* ev_requant_double(x, m, s) per lane: xl above is sat32(x << max(s, 0)), right min(s, 0).
- * Callers with an exact left shift of their own fold it into xl's VQSHL. */
-static inline int32x4_t ev_requant_double_mve_n(int32x4_t x, int32_t m, int32_t s)
-{
-    return ev_rdhm_rshift_mve_n(vqshlq_r_s32(x, s > 0 ? s : 0), m, vdupq_n_s32(s < 0 ? s : 0));
-}
-
-/* clamp(requant(x) + y_zp, lo, hi) with scalar multiplier and shift. */
-static inline int32x4_t ev_out_double_mve_n(int32x4_t x, int32_t m, int32_t s, int32_t y_zp, int32_t lo, int32_t hi)
-{
-    const int32x4_t y = vqaddq_n_s32(ev_requant_double_mve_n(x, m, s), y_zp);
-    return vminq_s32(vmaxq_s32(y, vdupq_n_s32(lo)), vdupq_n_s32(hi));
 }
 
 #endif

@@ -123,13 +123,12 @@ static void ev_gemm_im2col_row(const ev_conv_params *p, const int8_t *plane, int
 
 
 /* n_quads x 4 consecutive outputs of one channel from rows x + q*step (q < 4 per quad),
- * double rounding, to y. The requantization constants are copied into locals first: the
+ * double rounding, to y. The requantization constants are copied into a local first: the
  * dot product's asm clobbers memory, which would reload them from *rq on every quad. */
 static __attribute__((noinline)) void ev_gemm_quads_mve(const int8_t *x, int32_t step, const int8_t *w, int32_t k,
                                                         int32_t b, int32_t n_quads, const ev_requant_n *rq, int8_t *y)
 {
-    const int32_t left = rq->left, m = rq->m, right = rq->right, y_zp = rq->y_zp;
-    const int32x4_t neg_fix = rq->neg_fix, lo = rq->lo, hi = rq->hi;
+    const ev_requant_n r = *rq;
     for (; n_quads > 0; --n_quads, x += 4 * step, y += 4) {
         const int8_t *x0 = x, *x1 = x + step, *x2 = x1 + step, *x3 = x2 + step, *wr = w;
         int32_t a0 = b, a1 = b, a2 = b, a3 = b;
@@ -139,11 +138,7 @@ static __attribute__((noinline)) void ev_gemm_quads_mve(const int8_t *x, int32_t
         v = vsetq_lane_s32(a1, v, 1);
         v = vsetq_lane_s32(a2, v, 2);
         v = vsetq_lane_s32(a3, v, 3);
-        /* ev_out_double_n, spelled out on the locals */
-        v = vqrdmulhq_n_s32(vqshlq_r_s32(v, left), m);
-        v = vqaddq_s32(v, vandq_s32(vshrq_n_s32(v, 31), neg_fix));
-        v = vqaddq_n_s32(vrshlq_n_s32(v, right), y_zp);
-        vstrbq_s32(y, vminq_s32(vmaxq_s32(v, lo), hi));
+        vstrbq_s32(y, ev_out_double_n(v, &r));
     }
 }
 
