@@ -44,15 +44,14 @@ def compare(reference: np.ndarray, predicted: np.ndarray) -> dict[str, float | N
 
 
 def float_inputs_for(program: Program, int8_inputs: dict[str, np.ndarray],
-                     inputs_path: str | Path | None) -> tuple[dict[str, np.ndarray], str]:
+                     given_floats: dict[str, np.ndarray] | None = None,
+                     inputs_path: str | Path | None = None) -> tuple[dict[str, np.ndarray], str]:
     """What the float model is fed, and a phrase saying where it came from: the --inputs
-    file's float arrays under the model's input names, else the int8 vectors dequantized."""
-    from edgevio import fileio
-
-    if inputs_path is not None:
-        arrays = fileio.read_npz(inputs_path, "inputs")
-        if set(program.float_inputs) <= set(arrays) and all(arrays[k].dtype.kind == "f" for k in program.float_inputs):
-            return {k: np.asarray(arrays[k], dtype=np.float32) for k in program.float_inputs}, f"float inputs of {inputs_path}"
+    file's float arrays under the model's input names (`given_floats`, as
+    edgevio.verify.load_inputs returned them), else the int8 vectors dequantized."""
+    if given_floats is not None:
+        return ({k: np.asarray(given_floats[k], dtype=np.float32) for k in program.float_inputs},
+                f"float inputs of {inputs_path}")
     out = {}
     for fname, qname in program.float_inputs.items():
         t = program.tensors[qname]
@@ -90,15 +89,17 @@ def load_float_model(path: str | Path, program: Program):
 
 
 def against_float(program: Program, float_model: str | Path, firmware_int8: dict[str, np.ndarray],
-                  int8_inputs: dict[str, np.ndarray], inputs_path: str | Path | None, model=None) -> dict[str, Any]:
+                  int8_inputs: dict[str, np.ndarray], given_floats: dict[str, np.ndarray] | None = None,
+                  inputs_path: str | Path | None = None, model=None) -> dict[str, Any]:
     """The report section: per float output name, the five figures of the firmware's
-    dequantized outputs against the float model's (`model`: load_float_model's, if loaded)."""
+    dequantized outputs against the float model's (`model`: load_float_model's, if loaded;
+    `given_floats` and `inputs_path` as float_inputs_for takes them)."""
     from edgevio.infer import run_onnxruntime
     from edgevio.refint.interpreter import dequantize_outputs
 
     if model is None:
         model = load_float_model(float_model, program)
-    feed, source = float_inputs_for(program, int8_inputs, inputs_path)
+    feed, source = float_inputs_for(program, int8_inputs, given_floats, inputs_path)
     want = run_onnxruntime(model, feed)
     got = dequantize_outputs(program, firmware_int8)
     outputs = {}

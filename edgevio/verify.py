@@ -225,24 +225,28 @@ def _check_input_arrays(program: Program, arrays: dict[str, np.ndarray], path, n
         raise UserError(f"inputs arrays in {path} disagree on the number of samples: {counts}.")
 
 
-def load_inputs(program: Program, path: str | Path) -> dict[str, np.ndarray]:
-    """Calibration-format .npz (float, keyed by model input names) or int8 keyed by program inputs."""
+def load_inputs(program: Program, path: str | Path) -> tuple[dict[str, np.ndarray], dict[str, np.ndarray] | None]:
+    """Calibration-format .npz (float, keyed by model input names) or int8 keyed by program
+    inputs. Returns the int8 program inputs, and the file's float arrays under the model
+    input names where it holds them as floats (what `--float` feeds the float model), else None."""
     from edgevio.refint.interpreter import check_inputs, quantize_inputs
 
     arrays = fileio.read_npz(path, "inputs")
     floats, ints = list(program.float_inputs), list(program.inputs)
     have_float = bool(floats) and set(floats) <= set(arrays)
     have_int = set(ints) <= set(arrays)
-    if have_float and (not have_int or all(arrays[k].dtype.kind == "f" for k in floats)):
+    all_float = have_float and all(arrays[k].dtype.kind == "f" for k in floats)
+    if have_float and (not have_int or all_float):
         _check_input_arrays(program, arrays, path, floats, as_float=True)
-        q = quantize_inputs(program, {k: arrays[k] for k in floats})
+        given = {k: arrays[k] for k in floats}
+        q = quantize_inputs(program, given)
         check_inputs(program, q)
-        return q
+        return q, given if all_float else None
     if have_int:
         _check_input_arrays(program, arrays, path, ints, as_float=False)
         q = {k: arrays[k] for k in ints}
         check_inputs(program, q)
-        return q
+        return q, None
     want = floats or ints
     missing = next(k for k in want if k not in arrays)
     raise UserError(f"inputs file {path} has no array for model input {missing!r} (it has "
@@ -364,8 +368,9 @@ def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, s
     # the stored vectors and outputs against each other and a fresh reference run: a stale
     # or damaged build is bad input (exit 2), not a firmware failure
     inputs, expected = load_stored_vectors(build_dir, program, info)
+    given_floats = None
     if inputs_path is not None:
-        inputs = load_inputs(program, inputs_path)
+        inputs, given_floats = load_inputs(program, inputs_path)
         expected = run_program(program, inputs)
     if float_model is not None:
         from edgevio.accuracy import load_float_model
@@ -404,7 +409,7 @@ def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, s
         from edgevio.accuracy import against_float
 
         against = against_float(program, float_model, firmware_arrays(program, run, expected, n), inputs,
-                                inputs_path, float_onnx)
+                                given_floats, inputs_path, float_onnx)
     timing: dict[str, Any] = {"inferences": run.inferences}
     if run.inferences and run.tick_hz:
         per = run.ticks / run.inferences

@@ -60,15 +60,20 @@ def test_verify_float_cli(user_build, tmp_path):
     assert ort["rmse"] == pytest.approx(m["rmse"], rel=0.05) and ort["cosine"] == pytest.approx(m["cosine"], abs=1e-3)
 
 
-def test_verify_float_on_float_inputs(user_build, tmp_path):
-    """--inputs in the calibration format: the float model sees those float values."""
+def test_verify_float_on_float_inputs(user_build, tmp_path, monkeypatch):
+    """--inputs in the calibration format: the float model sees those float values, read
+    from the file once (the int8 vectors and the float feed come from one read)."""
     fp, q, build = user_build
     fileio.write_npz(tmp_path / "x.npz", torch_models.calibration("conv1d", 17, seed=5))
     from edgevio.verify import verify_build
 
+    reads = []
+    read_npz = fileio.read_npz
+    monkeypatch.setattr(fileio, "read_npz", lambda path, *a, **k: reads.append(Path(path).name) or read_npz(path, *a, **k))
     r = verify_build(build, inputs_path=tmp_path / "x.npz", float_model=fp)["float"]
     assert r["samples"] == 17 and r["inputs"].startswith("float inputs of")
     assert all(m["cosine"] > 0.99 for m in r["outputs"].values())
+    assert reads.count("x.npz") == 1, reads
 
 
 def test_verify_float_refuses_wrong_models(user_build, tmp_path):

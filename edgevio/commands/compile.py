@@ -60,7 +60,7 @@ def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: in
     vecs = None
     if inputs is not None:
         from edgevio.verify import load_inputs
-        vecs = load_inputs(program, inputs)
+        vecs, _ = load_inputs(program, inputs)
     sha = generate.file_sha256(model) if Path(model).is_file() else ""
     build = generate.render(program, profile, vecs, n_vectors, seed, Path(model).name, sha)
     generate.write(build, out)

@@ -20,17 +20,18 @@ from edgevio.serial.protocol import Link, SerialError, open_port
 from edgevio.sim import make, qemu
 
 
-def _vectors(program, build_dir: Path, inputs_path, info: dict) -> tuple[dict, dict]:
+def _vectors(program, build_dir: Path, inputs_path, info: dict) -> tuple[dict, dict, dict | None]:
     """The build's vectors and expected outputs (checked against the reference interpreter,
-    UserError on a stale or damaged build), or inputs_path's and the reference's outputs."""
+    UserError on a stale or damaged build), or inputs_path's and the reference's outputs;
+    and inputs_path's float arrays where it holds them (edgevio.verify.load_inputs)."""
     from edgevio.refint.interpreter import run_program
     from edgevio.verify import load_inputs, load_stored_vectors
 
     stored = load_stored_vectors(build_dir, program, info)
     if inputs_path is None:
-        return stored
-    inputs = load_inputs(program, inputs_path)
-    return inputs, run_program(program, inputs)
+        return stored + (None,)
+    inputs, given_floats = load_inputs(program, inputs_path)
+    return inputs, run_program(program, inputs), given_floats
 
 
 @contextlib.contextmanager
@@ -64,7 +65,7 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
     if sim not in (None, "qemu"):
         raise UserError(f"unknown simulator {sim!r} (validate supports qemu).")
     build_dir, program, build = load_build(build_dir)
-    inputs, expected = _vectors(program, build_dir, inputs_path, build)
+    inputs, expected, given_floats = _vectors(program, build_dir, inputs_path, build)
     float_onnx = None
     if float_model is not None:
         from edgevio.accuracy import load_float_model
@@ -108,7 +109,7 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
         from edgevio.accuracy import against_float
 
         fw = {k: r.reshape(np.shape(expected[k])) for k, r in zip(program.outputs, received)}
-        against = against_float(program, float_model, fw, inputs, inputs_path, float_onnx)
+        against = against_float(program, float_model, fw, inputs, given_floats, inputs_path, float_onnx)
     per = float(np.mean(ticks)) if ticks else 0.0
     timing: dict[str, Any] = {"ticks_per_inference": per, "tick_hz": info.tick_hz}
     if sim == "qemu":
