@@ -102,3 +102,16 @@ def test_rewrite_report_without_equivalence_figure_renders(tmp_path):
     code, out = run_cli("report", tmp_path / "r", "-o", tmp_path / "report.md")
     assert code == 0, out
     assert "## Rewrites" in (tmp_path / "report.md").read_text()
+
+
+def test_each_report_is_read_and_parsed_once(tmp_path, monkeypatch):
+    """The output check (which files are inputs) and the page come from one read of each file."""
+    from edgevio import fileio
+
+    _write(tmp_path, _reports())
+    parsed = []
+    json_loads = fileio.json_loads
+    monkeypatch.setattr(fileio, "json_loads", lambda text: parsed.append(text) or json_loads(text))
+    res = CliRunner().invoke(main, ["report", str(tmp_path), "-o", str(tmp_path / "report.md")])
+    assert res.exit_code == 0, res.output
+    assert len(parsed) == len(_reports()) == len(set(parsed))

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import click
 
-from edgevio.commands._common import check_outputs, emit_json, json_option
+from edgevio.commands._common import emit_json, json_option
 
 
 @click.command("report")
@@ -20,11 +20,10 @@ def command(paths, output, tolerance, json_path):
     as one page: model, rewrites, quantization SQNR, NPU/CPU placement and memory,
     firmware, byte-exactness runs (verify, validate), the firmware against the float model,
     odometry accuracy, and two verdicts: firmware bytes, and int8 accuracy against float."""
-    from edgevio.report import input_files, report
+    from edgevio.report import report
 
-    # before any work: a bad -o / --json path, or one naming an input (`report build -o
-    # build/build.json`, `report r.json -o r.json`) would lose the input or fail at the end
-    check_outputs(inputs=list(paths) + input_files(paths), outputs=(output, json_path))
+    # report checks -o and --json against its inputs before any work (`report build -o
+    # build/build.json`, `report r.json -o r.json` would lose the input)
     r = report(list(paths), output, json_path, tolerance)
     click.echo(f"report -> {output}: " + ", ".join(f"{k} x{len(v)}" for k, v in r["reports"].items()))
     for what, v in r["verdict"].items():

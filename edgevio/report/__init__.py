@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from edgevio import fileio
 from edgevio.errors import UserError
@@ -140,61 +140,71 @@ def _regular_files(directory: Path) -> list[Path]:
     return [f for f in sorted(directory.glob("*.json")) + sorted(directory.glob("*/build.json")) if f.is_file()]
 
 
-def input_files(paths: list[str | Path]) -> list[Path]:
-    """The files collect reads as reports: each file given by name, and a directory's *.json
-    and */build.json that are edgevio reports (not, say, the page's own --json from an
-    earlier run, which report may overwrite)."""
-    files = []
-    for p in map(Path, paths):
-        if p.is_dir():
-            for f in _regular_files(p):
-                try:
-                    if kind_of(fileio.json_loads(f.read_text())) is not None:
-                        files.append(f)
-                except (OSError, UnicodeDecodeError, ValueError):
-                    files.append(f)  # unreadable: collect names it; never overwrite it
-        elif p.is_file():
-            files.append(p)
-    return files
+class ReadInput(NamedTuple):
+    """One file report reads, read and parsed once (input_files and collect both use it)."""
+    given: Path          # the path on the command line
+    file: Path | None    # the file read (None: `given` does not exist or is not a regular file)
+    explicit: bool       # given by name, not found in a directory
+    data: Any            # its JSON, or the exception that stopped the read
 
 
-def collect(paths: list[str | Path]) -> dict[str, list[tuple[str, dict]]]:
-    """Reports by kind, each as (file name, contents), in file-name order. A directory
-    contributes every report among its *.json files (and its fw/build.json-style
-    subdirectories' build.json); a file given by name must be a report."""
-    found: dict[str, list[tuple[str, dict]]] = {k: [] for k, _ in KINDS}
+def read_inputs(paths: list[str | Path]) -> list[ReadInput]:
+    """Each file given by name, and a directory's *.json and */build.json, in order."""
+    read = []
     for p in map(Path, paths):
         if p.is_dir():
-            files = _regular_files(p)
-            explicit = False
+            files, explicit = _regular_files(p), False
         elif p.is_file():
             files, explicit = [p], True
-        elif p.exists():
-            raise UserError(f"report input {p} is not a regular file (a FIFO or device is never read).")
         else:
-            raise UserError(f"report input {p} does not exist.")
+            why = ("is not a regular file (a FIFO or device is never read)" if p.exists() else "does not exist")
+            read.append(ReadInput(p, None, True, UserError(f"report input {p} {why}.")))
+            continue
         for f in files:
             try:
                 data = fileio.json_loads(f.read_text())
             except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-                # in a directory too: an unreadable *.json there is most likely a report cut
-                # short (a copy interrupted, a disk full), and a page rendered without it would
-                # look complete while a section (and maybe the verdict) is missing. A reviewer
-                # reads the page, not stderr, so a warning is not enough: stop and name it.
-                if explicit:
-                    raise UserError(f"report input {f} is not a JSON file ({_reason(exc)}).") from None
-                raise UserError(f"report input {f} is not a JSON file ({_reason(exc)}): repair it or move it "
-                                f"out of {p}.") from None
-            kind = kind_of(data)
-            if kind is None:
-                if explicit:
-                    raise UserError(f"report input {f} is not a report of an edgevio command.")
-                continue  # valid JSON of another tool's: not ours to render
-            _conform(data, SCHEMAS[kind], "", f"{kind} report {f}")
-            name = str(f.relative_to(p)) if not explicit else f.name
-            if any(_same(data, seen) for _, seen in found[kind]):
-                continue  # the same report twice (compile --json and the build's build.json)
-            found[kind].append((name, data))
+                data = exc
+            read.append(ReadInput(p, f, explicit, data))
+    return read
+
+
+def input_files(read: list[ReadInput]) -> list[Path]:
+    """The files collect reads as reports: each file given by name, and a directory's *.json
+    and */build.json that are edgevio reports (not, say, the page's own --json from an
+    earlier run, which report may overwrite) or cannot be read (collect names those; never
+    overwrite one)."""
+    return [r.file for r in read if r.file is not None
+            and (r.explicit or isinstance(r.data, Exception) or kind_of(r.data) is not None)]
+
+
+def collect(paths: list[str | Path], read: list[ReadInput]) -> dict[str, list[tuple[str, dict]]]:
+    """Reports by kind from read_inputs(paths), each as (file name, contents), in file-name order. A directory
+    contributes every report among its *.json files (and its fw/build.json-style
+    subdirectories' build.json); a file given by name must be a report."""
+    found: dict[str, list[tuple[str, dict]]] = {k: [] for k, _ in KINDS}
+    for p, f, explicit, data in read:
+        if f is None:
+            raise data
+        if isinstance(data, Exception):
+            # in a directory too: an unreadable *.json there is most likely a report cut
+            # short (a copy interrupted, a disk full), and a page rendered without it would
+            # look complete while a section (and maybe the verdict) is missing. A reviewer
+            # reads the page, not stderr, so a warning is not enough: stop and name it.
+            if explicit:
+                raise UserError(f"report input {f} is not a JSON file ({_reason(data)}).")
+            raise UserError(f"report input {f} is not a JSON file ({_reason(data)}): repair it or move it "
+                            f"out of {p}.")
+        kind = kind_of(data)
+        if kind is None:
+            if explicit:
+                raise UserError(f"report input {f} is not a report of an edgevio command.")
+            continue  # valid JSON of another tool's: not ours to render
+        _conform(data, SCHEMAS[kind], "", f"{kind} report {f}")
+        name = str(f.relative_to(p)) if not explicit else f.name
+        if any(_same(data, seen) for _, seen in found[kind]):
+            continue  # the same report twice (compile --json and the build's build.json)
+        found[kind].append((name, data))
     if not any(found.values()):
         raise UserError(f"no edgevio JSON reports found in {', '.join(map(str, paths))} "
                         "(write them with each command's --json).")
@@ -328,11 +338,12 @@ def report(paths: list[str | Path], output: str | Path, json_path: str | Path | 
     was read and the verdicts."""
     from edgevio.commands._common import check_outputs
 
-    # before reading anything: `report build -o build/build.json` would replace an input
-    check_outputs(inputs=list(paths) + input_files(paths), outputs=(output, json_path))
+    read = read_inputs(paths)
+    # before any other work: `report build -o build/build.json` would replace an input
+    check_outputs(inputs=list(paths) + input_files(read), outputs=(output, json_path))
     if not (tolerance >= 0 and tolerance != float("inf")):
         raise UserError(f"--tolerance must be a finite fraction >= 0 (0.25 = int8 up to 25% worse), got {tolerance}.")
-    found = collect(paths)
+    found = collect(paths, read)
     if Path(output).suffix.lower() in (".html", ".htm"):
         from edgevio.report.html import render_html
 
