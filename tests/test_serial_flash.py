@@ -259,3 +259,17 @@ def test_flash_bad_input_is_exit_2(tmp_path):
         res = CliRunner().invoke(main, args)
         assert res.exit_code == 2, res.output
         assert "Traceback" not in res.output and len(res.output.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize("port", ["spy://loop://?file={tmp}/notes.txt", "hwgrep://.*", "socket://example.com:9"])
+def test_library_entry_points_refuse_a_port_before_any_work(tmp_path, port):
+    """flash_build and validate_build check --port first: the build directory here does not
+    exist, so an answer about it would mean work was done with the port unchecked."""
+    from edgevio.serial.flash import flash_build
+    from edgevio.serial.validate import validate_build
+
+    port = port.format(tmp=tmp_path)
+    for call in (lambda: flash_build(tmp_path / "nobuild", port), lambda: validate_build(tmp_path / "nobuild", port)):
+        with pytest.raises(SerialError, match="is refused"):
+            call()
+    assert not (tmp_path / "notes.txt").exists()

@@ -30,9 +30,6 @@ def command(target, port, image, baud, timeout, erase, verify, go, json_path):
 
     read = build_files(target) if Path(target).is_dir() else (target,)
     check_outputs(inputs=read, outputs=[json_path])
-    from edgevio.serial.protocol import check_port
-
-    check_port(port)  # before any work: some URL handlers write files
     r = flash_build(target, port, image, baud=baud, timeout=timeout, erase=erase, verify=verify, go=go)
     segs = ", ".join(f"{s['bytes']} B at {s['address']}" for s in r["segments"])
     click.echo(f"flashed {r['image']} over {port} (bootloader {r['bootloader_version']}, product ID {r['product_id']}): "

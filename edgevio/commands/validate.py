@@ -36,9 +36,6 @@ def command(build_dir, port, sim, inputs, baud, timeout, quit_after, float_model
     from edgevio.serial.validate import validate_build
 
     check_outputs(inputs=(inputs, float_model) + build_files(build_dir), outputs=(json_path,))
-    if port is not None:  # before any work: some URL handlers write files
-        from edgevio.serial.protocol import check_port
-        check_port(port)
     r = validate_build(build_dir, port, sim, inputs, baud, timeout, quit_after, float_model)
     click.echo(f"validate {build_dir} on {r['device']}: {r['vectors']} vectors, {r['bytes_compared']} bytes "
                f"compared, {r['bytes_differing']} bytes differing")

@@ -16,14 +16,16 @@ from typing import Any
 from edgevio.errors import CheckFailed, UserError
 from edgevio.serial import elfimage
 from edgevio.serial.bootloader import Bootloader, open_port
+from edgevio.serial.protocol import check_port
 from edgevio.sim import make
 
 ERASE_MODES = ("none", "mass")
 DEFAULT_IMAGE = "fw_n6dk_serial.elf"
 
 
-def flash_image(image_path: str | Path, port: str, baud: int = 115200, timeout: float = 5.0,
-                erase: str = "none", verify: bool = True, go: bool = True) -> dict[str, Any]:
+def _flash_image(image_path: str | Path, port: str, baud: int = 115200, timeout: float = 5.0,
+                 erase: str = "none", verify: bool = True, go: bool = True) -> dict[str, Any]:
+    """flash_build's load of one ELF (its port checked there)."""
     if erase not in ERASE_MODES:
         raise UserError(f"unknown erase mode {erase!r} (expected one of {', '.join(ERASE_MODES)}).")
     image = elfimage.load(image_path)
@@ -78,6 +80,7 @@ def _build_target(build: Path) -> str:
 
 def flash_build(target: str | Path, port: str, image: str | None = None, **kw) -> dict[str, Any]:
     """Flash a build directory's image (default fw_n6dk_serial.elf, built if missing) or an ELF file."""
+    check_port(port)  # before any work: some of pyserial's URL handlers write files
     target = Path(target)
     if target.is_dir():
         if not (target / "build.json").is_file():
@@ -95,5 +98,5 @@ def flash_build(target: str | Path, port: str, image: str | None = None, **kw) -
                 raise UserError(f"{target} was compiled for {_build_target(target)}, whose firmware has no {name} "
                                 f"(make {rule}) to flash; compile for a target whose boards include it (--target stm32n6-npu for the N6570-DK images), or pass an ELF.")
             make.build(target, rule)
-        return flash_image(target / name, port, **kw)
-    return flash_image(target, port, **kw)
+        return _flash_image(target / name, port, **kw)
+    return _flash_image(target, port, **kw)

@@ -166,10 +166,11 @@ def check_port(url: str) -> None:
 def open_port(url: str, baud: int = 115200, timeout: float = 10.0, parity: str = "N"):
     """A pyserial port: a device path (/dev/ttyACM0), a pty, or a URL (socket://host:port,
     loop://); parity "N" (the harness, 8N1) or "E" (the STM32 bootloader, 8E1). Reads
-    return within 0.5 s so every caller's deadline holds. Failure to open is one sentence."""
+    return within 0.5 s so every caller's deadline holds. Failure to open is one sentence.
+    A caller's URL has passed check_port before any work (validate_build, flash_build;
+    qemu_link's is its own loopback socket)."""
     import serial
 
-    check_port(url)
     try:
         return serial.serial_for_url(url, baudrate=baud, parity=parity, timeout=min(timeout, 0.5),
                                      write_timeout=timeout)

@@ -16,7 +16,7 @@ from typing import Any
 import numpy as np
 
 from edgevio.errors import UserError
-from edgevio.serial.protocol import Link, SerialError, open_port
+from edgevio.serial.protocol import Link, SerialError, check_port, open_port
 from edgevio.sim import make, qemu
 
 
@@ -64,6 +64,8 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
         raise UserError("give either --port (a board's serial port) or --sim qemu.")
     if sim not in (None, "qemu"):
         raise UserError(f"unknown simulator {sim!r} (validate supports qemu).")
+    if port is not None:
+        check_port(port)  # before any work: some of pyserial's URL handlers write files
     build_dir, program, build = load_build(build_dir)
     inputs, expected, given_floats = _vectors(program, build_dir, inputs_path, build)
     float_onnx = None
