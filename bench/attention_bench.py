@@ -12,13 +12,13 @@ nn.MultiheadAttention fast path off, as a user following torch's docs gets them.
 
 from __future__ import annotations
 
-import math
 import os
 import tempfile
 from pathlib import Path
 
 import numpy as np
 
+from bench.quant_bench import _data, _ort_quantize, sqnr_db
 from bench.table import Table
 
 D_MODEL, HEADS, POSITIONS = 32, 4, 50
@@ -127,28 +127,13 @@ def export_block(name: str, path: str | Path) -> tuple[int, ...]:
 
 
 def data(shape, n: int, seed: int) -> dict[str, np.ndarray]:
-    return {"x": np.random.default_rng(seed).standard_normal((n,) + tuple(shape)).astype(np.float32)}
-
-
-def sqnr_db(ref: np.ndarray, est: np.ndarray) -> float:
-    ref, est = ref.astype(np.float64), est.astype(np.float64)
-    return float(10 * math.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
+    """n standard-normal samples of the block's input x (quant_bench's held-out data)."""
+    return _data("x", tuple(shape), n, seed)
 
 
 def ort_quantize_static(float_path: Path, calib: dict[str, np.ndarray], out: Path) -> None:
     """onnxruntime's int8 QDQ, per-channel weights, MinMax: the peer edgevio is measured against."""
-    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
-
-    class Reader:
-        def __init__(self):
-            self.rows = iter([{"x": calib["x"][i:i + 1]} for i in range(len(calib["x"]))])
-
-        def get_next(self):
-            return next(self.rows, None)
-
-    quantize_static(str(float_path), str(out), Reader(), quant_format=QuantFormat.QDQ, per_channel=True,
-                    activation_type=QuantType.QInt8, weight_type=QuantType.QInt8,
-                    calibrate_method=CalibrationMethod.MinMax)
+    _ort_quantize(float_path, calib, "x", out, "minmax")
 
 
 def pipeline(name: str, work: Path, sims=("host",), n_calib: int = 64, n_held: int = 200) -> dict:

@@ -78,14 +78,19 @@ def _ort_quantize(fpath, data, name, out, method):
                         extra_options={"CalibPercentile": 99.99})
 
 
+def sqnr_db(ref: np.ndarray, est: np.ndarray) -> float:
+    """10 log10(signal / noise) of `est` against `ref`, in float64 (noise floored at 1e-30)."""
+    ref, est = ref.astype(np.float64), est.astype(np.float64)
+    return float(10 * np.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
+
+
 def _sqnr(float_path, q_path, data) -> float:
     from edgevio.infer import run_onnxruntime
 
     f = run_onnxruntime(float_path, data)
     q = run_onnxruntime(q_path, data)
     k = next(iter(f))
-    ref, est = f[k].astype(np.float64), q[k].astype(np.float64)
-    return float(10 * np.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
+    return sqnr_db(f[k], q[k])
 
 
 # The child's own peak: VmHWM of its address space. (ru_maxrss is not: Linux carries the
