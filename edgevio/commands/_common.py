@@ -17,6 +17,37 @@ def json_option(f):
                         default=None, help="Also write the report as JSON to this path.")(f)
 
 
+def target_option(f):
+    """--target for the verbs that place and build a model on a target profile (check, compile)."""
+    from edgevio.codegen import targets
+
+    return click.option("--target", "target", default=targets.DEFAULT_TARGET, show_default=True,
+                        help=f"Target profile ({', '.join(targets.available())}, or a .toml file). "
+                             f"{targets.TARGET_NOTE}")(f)
+
+
+def model_inputs(model: str, target: str) -> list:
+    """The files check and compile read: MODEL (a QDQ file, or an integer program directory
+    and every file in it) and the target's profile file."""
+    from edgevio.codegen import targets
+
+    program_files = sorted(Path(model).iterdir()) if Path(model).is_dir() else []
+    return [model, targets.profile_path(target), *program_files]
+
+
+def inputs_option(f):
+    """--inputs for the verbs that run a build's firmware (verify, validate)."""
+    return click.option("--inputs", type=click.Path(dir_okay=False), default=None,
+                        help="Test inputs (.npz, calibration format) instead of the build's own vectors.")(f)
+
+
+def float_option(whose: str):
+    """--float for verify and validate: `whose` outputs are compared with the float model's."""
+    return click.option("--float", "float_model", type=click.Path(dir_okay=False), default=None,
+                        help=f"Float ONNX model the build was quantized from: also report {whose} outputs against "
+                             "it (RMSE, MAE, max error, cosine, L2 relative error per output).")
+
+
 def table_options(f):
     """--top N / --quiet for a command's per-layer (per-step) table; the command gets `top`:
     None for the whole table, 0 for none, N for the N rows that matter most."""

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import click
 
 from edgevio import check as checker
 from edgevio.codegen import targets
-from edgevio.commands._common import check_outputs, emit_json, json_option, table_options, table_rows
+from edgevio.commands._common import (check_outputs, emit_json, json_option, model_inputs, table_options, table_rows,
+                                      target_option)
 from edgevio.commands.compile import load_program
 from edgevio.errors import CheckFailed
 
@@ -24,8 +23,7 @@ def check_model(model: str, target: str = "stm32n6-npu", rounding: str | None = 
 
 @click.command("check")
 @click.argument("model", type=click.Path())
-@click.option("--target", "target", default=targets.DEFAULT_TARGET, show_default=True,
-              help=f"Target profile ({', '.join(targets.available())}, or a .toml file). {targets.TARGET_NOTE}")
+@target_option
 @click.option("--fail-on-cpu", is_flag=True, help="Exit 1 if any step falls back to the CPU (on an NPU target).")
 @table_options
 @json_option
@@ -36,9 +34,7 @@ def command(model, target, fail_on_cpu, top, quiet, json_path):
     falls back to the CPU)."""
     # before any work: a --json path that cannot be written, or that names the model or the
     # profile file, fails here rather than after the check
-    profile = targets.profile_path(target)
-    program_files = sorted(Path(model).iterdir()) if Path(model).is_dir() else []  # an integer program directory
-    check_outputs(inputs=[model, profile, *program_files], outputs=(json_path,))
+    check_outputs(inputs=model_inputs(model, target), outputs=(json_path,))
     report = check_model(model, target)
     click.echo(checker.render(report, str(model), table_rows(top, quiet)))
     emit_json(json_path, report)

@@ -9,7 +9,7 @@ import click
 
 from edgevio import fileio
 from edgevio.codegen import generate, targets
-from edgevio.commands._common import check_outputs, emit_json, json_option
+from edgevio.commands._common import check_outputs, emit_json, json_option, model_inputs, target_option
 from edgevio.errors import UserError
 from edgevio.lower.program import Program
 
@@ -72,8 +72,7 @@ def compile_model(model: str | Path, target: str, out: str | Path, n_vectors: in
 
 @click.command("compile")
 @click.argument("model", type=click.Path())
-@click.option("--target", "target", default=targets.DEFAULT_TARGET, show_default=True,
-              help=f"Target profile ({', '.join(targets.available())}, or a .toml file). {targets.TARGET_NOTE}")
+@target_option
 @click.option("-o", "--out", "out", required=True, type=click.Path(), help="Build directory to write.")
 @click.option("--vectors", "n_vectors", default=generate.DEFAULT_VECTORS, show_default=True, type=click.IntRange(1),
               help="Number of random int8 test vectors (ignored with --inputs).")
@@ -95,10 +94,8 @@ def command(model, target, out, n_vectors, seed, inputs, rounding, json_path):
         rel = str(Path(json_path).resolve().relative_to(Path(out).resolve()))
         if rel in ("build.json", "memory.json") or any(fnmatch.fnmatch(rel, p) for p in BUILT_PATTERNS):
             raise UserError(f"--json {json_path} names a file of the build {out} writes: name another file.")
-    program_files = sorted(Path(model).iterdir()) if Path(model).is_dir() else []  # an integer program directory
     # the profile file is read too: a --target inside OUT would be deleted by the swap
-    profile = targets.profile_path(target)
-    check_outputs(inputs=(model, inputs, profile, *program_files), outputs=() if inside else (json_path,),
+    check_outputs(inputs=(*model_inputs(model, target), inputs), outputs=() if inside else (json_path,),
                   dirs=(out,))
     report = compile_model(model, target, out, n_vectors, seed, inputs, rounding)
     mem = report["memory"]

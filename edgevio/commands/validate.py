@@ -6,7 +6,7 @@ from __future__ import annotations
 import click
 
 from edgevio.accuracy import summary_lines
-from edgevio.commands._common import check_outputs, emit_json, json_option, timing_line
+from edgevio.commands._common import check_outputs, emit_json, float_option, inputs_option, json_option, timing_line
 from edgevio.errors import CheckFailed
 from edgevio.verify import build_files
 
@@ -16,17 +16,14 @@ from edgevio.verify import build_files
 @click.option("--port", default=None, help="Serial port of the board: /dev/ttyACM0, a pty, socket://127.0.0.1:PORT or loop://.")
 @click.option("--sim", type=click.Choice(["qemu"]), default=None,
               help="Run the serial harness in QEMU mps3-an547, UART0 on a loopback socket.")
-@click.option("--inputs", type=click.Path(dir_okay=False), default=None,
-              help="Test inputs (.npz, calibration format) instead of the build's own vectors.")
+@inputs_option
 @click.option("--baud", default=921600, show_default=True, type=click.IntRange(min=1200),
               help="Baud rate (the STM32N6570-DK harness's USART1 runs at 921600; ignored by --sim qemu).")
 @click.option("--timeout", default=10.0, show_default=True, type=click.FloatRange(min=0.1),
               help="Seconds to wait for each reply.")
 @click.option("--quit/--no-quit", "quit_after", default=None,
               help="Ask the harness to return from main when done (default: only in QEMU).")
-@click.option("--float", "float_model", type=click.Path(dir_okay=False), default=None,
-              help="Float ONNX model the build was quantized from: also report the device's outputs against it "
-                   "(RMSE, MAE, max error, cosine, L2 relative error per output).")
+@float_option("the device's")
 @json_option
 def command(build_dir, port, sim, inputs, baud, timeout, quit_after, float_model, json_path):
     """Send BUILD_DIR's test vectors to its serial harness (`make -C BUILD_DIR m55-serial` or

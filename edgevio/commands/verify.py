@@ -5,7 +5,7 @@ from __future__ import annotations
 import click
 
 from edgevio.accuracy import summary_lines
-from edgevio.commands._common import check_outputs, emit_json, json_option, timing_line
+from edgevio.commands._common import check_outputs, emit_json, float_option, inputs_option, json_option, timing_line
 from edgevio.errors import CheckFailed
 from edgevio.verify import SIMS, build_files, verify_build
 
@@ -21,17 +21,14 @@ def _mismatch_sentence(w: dict) -> str:
 
 @click.command("verify")
 @click.argument("build_dir", type=click.Path(exists=True, file_okay=False))
-@click.option("--inputs", type=click.Path(dir_okay=False), default=None,
-              help="Test inputs (.npz, calibration format) instead of the build's own vectors.")
+@inputs_option
 @click.option("--sim", type=click.Choice(SIMS), default="host", show_default=True,
               help="host: gcc binary; qemu: Cortex-M55 ELF in QEMU mps3-an547.")
 @click.option("--sanitize", is_flag=True, help="Host only: run the ASan/UBSan build.")
 @click.option("--profile", is_flag=True, help="Also time every step (QEMU: instructions per inference).")
 @click.option("--placement/--no-placement", default=True, show_default=True,
               help="Print the arena placement of every tensor.")
-@click.option("--float", "float_model", type=click.Path(dir_okay=False), default=None,
-              help="Float ONNX model the build was quantized from: also report the firmware's outputs against "
-                   "it (RMSE, MAE, max error, cosine, L2 relative error per output).")
+@float_option("the firmware's")
 @json_option
 def command(build_dir, inputs, sim, sanitize, profile, placement, float_model, json_path):
     """Run BUILD_DIR's firmware and compare every output byte with the reference interpreter."""
