@@ -8,7 +8,6 @@ same reports give the same bytes on the same matplotlib.
 from __future__ import annotations
 
 import io
-from typing import Any
 
 import numpy as np
 
@@ -55,18 +54,23 @@ def with_series(evaluates: list[dict]) -> list[dict]:
     return [d for d in evaluates if isinstance(d.get("series"), dict) and d["series"].get("t_s")]
 
 
+def _estimates(evaluates: list[dict]) -> list[tuple[dict, dict, str, str]]:
+    """(report, its series, label, colour) of every evaluate report with a series: what the
+    figures over all estimates draw, each label in its fixed colour."""
+    evs = with_series(evaluates)
+    order = [_label(d) for d in evs]
+    return [(d, d["series"], lab, colour(lab, order)) for d, lab in zip(evs, order)]
+
+
 def trajectories(evaluates: list[dict], fmt: str = "png") -> bytes:
     """Top view (x, y) and height (z over time) of the reference and every estimate."""
     plt = _plt()
-    evs = with_series(evaluates)
-    order = [_label(d) for d in evs]
+    estimates = _estimates(evaluates)
     fig, (top, height) = plt.subplots(1, 2, figsize=(11, 4.2), gridspec_kw={"width_ratios": [1, 1.4]})
-    ref = evs[0]["series"]
+    ref = estimates[0][1]
     top.plot(ref["ref_xyz"][0], ref["ref_xyz"][1], color="black", lw=2, label="ground truth")
     height.plot(ref["t_s"], ref["ref_xyz"][2], color="black", lw=2, label="ground truth")
-    for d in evs:
-        s, lab = d["series"], _label(d)
-        c = colour(lab, order)
+    for d, s, lab, c in estimates:
         top.plot(s["est_xyz"][0], s["est_xyz"][1], color=c, lw=1.2, label=f"{lab} (align {d.get('align', '-')})")
         height.plot(s["t_s"], s["est_xyz"][2], color=c, lw=1.2, label=lab)
     top.set_xlabel("x [m]"), top.set_ylabel("y [m]"), top.set_title("top view")
@@ -81,12 +85,8 @@ def trajectories(evaluates: list[dict], fmt: str = "png") -> bytes:
 def errors_over_time(evaluates: list[dict], fmt: str = "png") -> bytes:
     """Position error (ATE) and orientation error (ARE) pose by pose, every estimate."""
     plt = _plt()
-    evs = with_series(evaluates)
-    order = [_label(d) for d in evs]
     fig, (pos, rot) = plt.subplots(2, 1, figsize=(11, 5), sharex=True)
-    for d in evs:
-        s, lab = d["series"], _label(d)
-        c = colour(lab, order)
+    for _, s, lab, c in _estimates(evaluates):
         pos.plot(s["t_s"], s["ate_m"], color=c, lw=1.2, label=lab)
         rot.plot(s["t_s"], s["are_deg"], color=c, lw=1.2, label=lab)
     pos.set_ylabel("position error [m]"), rot.set_ylabel("orientation error [deg]")
@@ -101,14 +101,11 @@ def errors_over_time(evaluates: list[dict], fmt: str = "png") -> bytes:
 def error_cdfs(evaluates: list[dict], fmt: str = "png") -> bytes:
     """Cumulative distribution of the position and orientation errors, every estimate."""
     plt = _plt()
-    evs = with_series(evaluates)
-    order = [_label(d) for d in evs]
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
-    for d in evs:
-        lab = _label(d)
+    for _, s, lab, c in _estimates(evaluates):
         for ax, key in zip(axes, ("ate_m", "are_deg")):
-            e = np.sort(np.asarray(d["series"][key], dtype=np.float64))
-            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", color=colour(lab, order), label=lab)
+            e = np.sort(np.asarray(s[key], dtype=np.float64))
+            ax.step(e, np.arange(1, len(e) + 1) / len(e), where="post", color=c, label=lab)
     axes[0].set_xlabel("position error [m]"), axes[1].set_xlabel("orientation error [deg]")
     for ax in axes:
         ax.set_ylabel("fraction of poses"), ax.set_ylim(0, 1.02), ax.grid(alpha=0.3)
