@@ -273,3 +273,16 @@ def test_library_entry_points_refuse_a_port_before_any_work(tmp_path, port):
         with pytest.raises(SerialError, match="is refused"):
             call()
     assert not (tmp_path / "notes.txt").exists()
+
+
+def test_a_silent_bootloader_times_out_in_one_sentence():
+    class Silent:  # a port that never answers
+        def read(self, n):
+            return b""
+
+        def write(self, data):
+            return len(data)
+
+    with pytest.raises(SerialError, match=r"^silent: the bootloader sent no answer to Get within 0\.2 s \(is the "
+                                          r"board in bootloader mode\?\)\.$"):
+        Bootloader(Silent(), "silent", timeout=0.2).get()

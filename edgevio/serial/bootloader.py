@@ -39,14 +39,10 @@ class Bootloader:
         self.version = 0
 
     def _read(self, n: int, what: str, timeout: float | None = None) -> bytes:
-        deadline = time.monotonic() + (self.timeout if timeout is None else timeout)
-        buf = bytearray()
-        while len(buf) < n:
-            if time.monotonic() > deadline:
-                raise SerialError(f"{self.name}: the bootloader sent no {what} within "
-                                  f"{self.timeout if timeout is None else timeout:g} s (is the board in bootloader mode?).")
-            buf += protocol.guarded(self.name, self.port.read, n - len(buf))
-        return bytes(buf)
+        wait = self.timeout if timeout is None else timeout
+        return protocol.read_exact(self.name, self.port, n, time.monotonic() + wait,
+                                   lambda got: f"{self.name}: the bootloader sent no {what} within {wait:g} s "
+                                               "(is the board in bootloader mode?).")
 
     def _write(self, data: bytes) -> None:
         protocol.guarded(self.name, self.port.write, data)

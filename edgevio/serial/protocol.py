@@ -69,6 +69,16 @@ def guarded(name: str, call, *args):
         raise SerialError(f"{name}: the serial link failed ({exc}).") from None
 
 
+def read_exact(name: str, port, n: int, deadline: float, late) -> bytes:
+    """n bytes from port by time.monotonic() `deadline`; past it, SerialError(late(bytes got))."""
+    buf = bytearray()
+    while len(buf) < n:
+        if time.monotonic() > deadline:
+            raise SerialError(late(len(buf)))
+        buf += guarded(name, port.read, n - len(buf)) or b""
+    return bytes(buf)
+
+
 class Link:
     """Requests and replies over an open pyserial port (any object with read/write)."""
 
@@ -76,15 +86,9 @@ class Link:
         self.port, self.name, self.timeout = port, name, timeout
 
     def _read_exact(self, n: int, deadline: float, what: str) -> bytes:
-        buf = bytearray()
-        while len(buf) < n:
-            if time.monotonic() > deadline:
-                raise SerialError(f"{self.name}: no complete {what} within {self.timeout:g} s "
-                                  f"(got {len(buf)} of {n} bytes); is the serial harness running there?")
-            chunk = guarded(self.name, self.port.read, n - len(buf))
-            if chunk:
-                buf += chunk
-        return bytes(buf)
+        return read_exact(self.name, self.port, n, deadline,
+                          lambda got: f"{self.name}: no complete {what} within {self.timeout:g} s "
+                                      f"(got {got} of {n} bytes); is the serial harness running there?")
 
     def write(self, data: bytes) -> None:
         """Bounded by --timeout plus the time the bytes take on the line."""
