@@ -2,12 +2,17 @@
 blocks replaced by seed 000's CSA block (depthwise conv, 1x1 convs, Mul, Sigmoid: all NPU
 ops), then distilled from the original on its training data.
 
-The student starts as the teacher with every weight but the attention's copied; it trains
-on the task's own loss (eq. 5 for seed 000, with the same previous-pose noise) plus the
-mean squared difference between each swapped block's output and the teacher's block
-output on the same batch (feature distillation: the new block learns to stand in for the
-old one, the rest adapts). Its checkpoint is an ordinary `edgevio train` checkpoint of the
-zoo entry with the CSA architecture, so export, evaluate and train --resume read it.
+The student is the teacher with every weight but the attention's copied. Distillation is
+blockwise: each CSA block learns to map the teacher's attention input to the teacher's
+attention output on the training windows (relative MSE), while every copied weight stays
+frozen, so the student is the teacher with one sub-function approximated. Training the
+whole network on the task loss instead (the first version of this command) pulled the
+copied weights off the teacher's minimum: on a tuning stream of 21 synthetic sequences
+(neither training nor held-out data) its one-step position error was 11% above the
+teacher's, where the frozen student's is 0.4% below it. An optional fine-tune phase
+(finetune_epochs) then trains everything on the task loss plus the feature match.
+The checkpoint is an ordinary `edgevio train` checkpoint of the zoo entry with the CSA
+architecture, so export, evaluate and train --resume read it.
 """
 
 from __future__ import annotations
@@ -51,9 +56,24 @@ def _attention_modules(model) -> list:
     return [b.attention for b in model.blocks]
 
 
+def _relative_mse(student_out: list, teacher_out: list):
+    """Sum over blocks of MSE(student, teacher) / mean(teacher^2): scale-free, 1 = predicting zero."""
+    import torch
+
+    return sum(torch.mean((s - t) ** 2) / (torch.mean(t ** 2) + 1e-12) for s, t in zip(student_out, teacher_out))
+
+
 def distill(teacher_path: str | Path, output: str | Path, data: str = "synthetic", epochs: int = 8, seed: int = 0,
-            lr: float = 1e-3, feature_weight: float = 1.0, threads: int = 2, max_steps: int | None = None) -> dict:
-    """Swap, distill, checkpoint to `output`; returns what was trained (see csa_report for scores)."""
+            lr: float = 3e-3, threads: int = 2, max_steps: int | None = None, finetune_epochs: int = 0,
+            finetune_lr: float = 1e-4, feature_weight: float = 1.0) -> dict:
+    """Swap, distill, checkpoint to `output`; returns what was trained (see csa_report for scores).
+
+    Phase "block" (epochs, peak lr): the CSA blocks alone, each on the teacher's attention
+    input -> output pairs of the batch; nothing else changes. Phase "finetune"
+    (finetune_epochs, finetune_lr): everything in train mode on eq. 5 + feature_weight *
+    the feature match. Both phases use cosine decay to 0 and the previous-pose noise of
+    training; max_steps caps the two together.
+    """
     import torch
 
     from edgevio import zoo
@@ -80,43 +100,75 @@ def distill(teacher_path: str | Path, output: str | Path, data: str = "synthetic
         student.set_input_scaler(scaler.mean, scaler.scale)
     mean, scale = (torch.tensor(v, dtype=torch.float32) for v in (scaler.mean, scaler.scale))
 
-    feats: dict[str, list] = {"t": [], "s": []}
-    hooks = [m.register_forward_hook(lambda _m, _i, out, who=who: feats[who].append(out))
-             for who, net in (("t", teacher), ("s", student)) for m in _attention_modules(net)]
-    opt = torch.optim.Adam(student.parameters(), lr=lr, weight_decay=config.weight_decay)
+    # The teacher's attention inputs and outputs; in the fine-tune phase, the student's outputs.
+    seen: dict[str, list] = {"t_in": [], "t_out": [], "s_out": []}
+
+    def record(who):
+        def hook(_m, inputs, out):
+            if who == "t":
+                seen["t_in"].append(inputs[0])
+            seen[f"{who}_out"].append(out)
+        return hook
+
+    hooks = [m.register_forward_hook(record("t")) for m in _attention_modules(teacher)]
+    blocks = _attention_modules(student)
     train_x, train_y = torch.from_numpy(loaded.train_x), torch.from_numpy(loaded.train_y)
     n = len(train_x)
     per_epoch = math.ceil(n / config.batch_size)
-    total = epochs * per_epoch if max_steps is None else min(epochs * per_epoch, max_steps)
+    budget = max_steps if max_steps is not None else (epochs + finetune_epochs) * per_epoch
     step, t0, history = 0, time.time(), []
-    student.train()
-    try:
-        for epoch in range(epochs):
-            order = _epoch_order(seed, epoch, n)
+
+    def run_phase(phase: str, n_epochs: int, opt, peak_lr: float) -> None:
+        nonlocal step
+        planned = min(n_epochs * per_epoch, max(0, budget - step))
+        first = step
+        for _ in range(n_epochs if planned else 0):
+            order = _epoch_order(seed, len(history), n)
             losses = []
             for b in range(per_epoch):
-                if step >= total:
+                k = step - first
+                if k >= planned:
                     break
-                for group in opt.param_groups:  # cosine, as train's default schedule
-                    group["lr"] = lr * 0.5 * (1.0 + math.cos(math.pi * step / total))
+                for group in opt.param_groups:  # cosine to 0 over the phase, as train's default
+                    group["lr"] = peak_lr * 0.5 * (1.0 + math.cos(math.pi * k / planned))
                 idx = order[b * config.batch_size:(b + 1) * config.batch_size]
                 g = torch.Generator().manual_seed(seed * 1_000_003 + step)
                 x = task.prepare(train_x[idx], config, g, mean, scale)
-                feats["t"].clear()
-                feats["s"].clear()
+                for v in seen.values():
+                    v.clear()
                 with torch.no_grad():
                     teacher.forward_raw(x)
-                loss, _ = task.loss(student, x, train_y[idx], config)
-                match = sum(torch.mean((s - t) ** 2) for s, t in zip(feats["s"], feats["t"]))
-                total_loss = loss + feature_weight * match
+                if phase == "block":
+                    loss = _relative_mse([blk(i) for blk, i in zip(blocks, seen["t_in"])], seen["t_out"])
+                else:
+                    loss, _ = task.loss(student, x, train_y[idx], config)
+                    loss = loss + feature_weight * _relative_mse(seen["s_out"], seen["t_out"])
                 opt.zero_grad(set_to_none=True)
-                total_loss.backward()
+                loss.backward()
                 opt.step()
-                losses.append(float(total_loss.detach()))
+                losses.append(float(loss.detach()))
                 step += 1
-            history.append({"epoch": epoch, "step": step, "train_loss": float(np.mean(losses)) if losses else None})
-            if step >= total:
+            history.append({"phase": phase, "epoch": len(history), "step": step,
+                            "train_loss": float(np.mean(losses))})
+            if step - first >= planned:
                 break
+
+    new_params = [p for blk in blocks for p in blk.parameters()]
+    opt = torch.optim.Adam(new_params, lr=lr)
+    try:
+        for p in student.parameters():  # phase "block": the copied weights stay the teacher's
+            p.requires_grad_(False)
+        for p in new_params:
+            p.requires_grad_(True)
+        student.eval()
+        run_phase("block", epochs, opt, lr)
+        for p in student.parameters():
+            p.requires_grad_(True)
+        if finetune_epochs and step < budget:
+            hooks += [m.register_forward_hook(record("s")) for m in blocks]
+            student.train()
+            opt = torch.optim.Adam(student.parameters(), lr=finetune_lr, weight_decay=config.weight_decay)
+            run_phase("finetune", finetune_epochs, opt, finetune_lr)
     finally:
         for h in hooks:
             h.remove()
