@@ -8,7 +8,7 @@ attention output on the training windows (relative MSE), while every copied weig
 frozen, so the student is the teacher with one sub-function approximated. Training the
 whole network on the task loss instead (the first version of this command) pulled the
 copied weights off the teacher's minimum: on a tuning stream of 21 synthetic sequences
-(neither training nor held-out data) its one-step position error was 11% above the
+(neither training nor held-out data) its one-step position error was 10% above the
 teacher's, where the frozen student's is 0.4% below it. An optional fine-tune phase
 (finetune_epochs) then trains everything on the task loss plus the feature match.
 The checkpoint is an ordinary `edgevio train` checkpoint of the zoo entry with the CSA
