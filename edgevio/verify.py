@@ -149,7 +149,8 @@ def _stored_npz(path: Path, what: str) -> dict[str, np.ndarray]:
 
 def _check_stored(path: Path, arrays: dict[str, np.ndarray], names: list[str], program: Program,
                   n: int | None) -> int:
-    """Every tensor of `names` as int8, samples first, with the program's per-sample shape."""
+    """Every tensor of `names` in its dtype (int8, or int16), samples first, with the
+    program's per-sample shape."""
     from edgevio.refint.interpreter import sample_shape
 
     for name in names:
@@ -157,8 +158,9 @@ def _check_stored(path: Path, arrays: dict[str, np.ndarray], names: list[str], p
             raise _damaged(path, f"has no array {name!r} (it has {sorted(arrays)})")
         arr = arrays[name]
         want = sample_shape(program.tensors[name].shape)
-        if arr.dtype != np.int8 or arr.ndim == 0 or tuple(arr.shape[1:]) != want:
-            raise _damaged(path, f"holds {name!r} as {arr.dtype} {tuple(arr.shape)}, the program needs int8 "
+        dtype = program.tensors[name].dtype
+        if arr.dtype != np.dtype(dtype) or arr.ndim == 0 or tuple(arr.shape[1:]) != want:
+            raise _damaged(path, f"holds {name!r} as {arr.dtype} {tuple(arr.shape)}, the program needs {dtype} "
                                  f"(N,) + {want}")
         if n is None:
             n = int(arr.shape[0])
@@ -333,13 +335,16 @@ def step_profile(program: Program, run: FirmwareRun, sim: str) -> list[dict[str,
 
 
 def firmware_arrays(program: Program, run: FirmwareRun, expected: dict[str, np.ndarray], n: int) -> dict[str, np.ndarray]:
-    """The firmware's outputs as int8 arrays shaped as the reference's (a missing or short
-    output is left as zeros: the byte comparison has already counted it as differing)."""
+    """The firmware's outputs as int8 (or int16, little endian) arrays shaped as the
+    reference's (a missing or short output is left as zeros: the byte comparison has already
+    counted it as differing)."""
     out = {}
     for k, name in enumerate(program.outputs):
-        arr = np.zeros(np.shape(expected[name]), dtype=np.int8).reshape(n, -1)
+        dtype = np.dtype(program.tensors[name].dtype).newbyteorder("<")
+        arr = np.zeros(np.shape(expected[name]), dtype=dtype).reshape(n, -1)
         for v in range(n):
-            got = np.frombuffer(run.outputs.get(v, {}).get(k, b""), dtype=np.int8)
+            raw = run.outputs.get(v, {}).get(k, b"")
+            got = np.frombuffer(raw[:len(raw) // dtype.itemsize * dtype.itemsize], dtype=dtype)
             if got.size == arr.shape[1]:
                 arr[v] = got
         out[name] = arr.reshape(np.shape(expected[name]))
@@ -384,7 +389,8 @@ def verify_build(build_dir: str | Path, inputs_path: str | Path | None = None, s
         first_bad = None
         per_output = {}
         for k, name in enumerate(program.outputs):
-            want = np.ascontiguousarray(expected[name]).reshape(n, -1)
+            # compared byte by byte: an int16 output is its little-endian bytes
+            want = np.ascontiguousarray(expected[name], dtype=expected[name].dtype.newbyteorder("<")).reshape(n, -1).view(np.int8)
             bad_here = 0
             for v in range(n):
                 got = np.frombuffer(run.outputs.get(v, {}).get(k, b""), dtype=np.int8)

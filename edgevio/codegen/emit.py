@@ -15,7 +15,7 @@ import numpy as np
 from edgevio.codegen import safety
 from edgevio.errors import UserError
 from edgevio.lower.arena import ArenaPlan
-from edgevio.lower.program import Program, Step
+from edgevio.lower.program import WIDE_OPS, Program, Step
 from edgevio.refint import tflite_softmax
 
 MAX_DIMS = 8
@@ -28,7 +28,7 @@ KERNEL_FILES = {"conv": "ev_conv.c", "fc": "ev_fc.c", "conv_gemm": ("ev_gemm.c",
                 "mul": "ev_eltwise.c", "requantize": "ev_requantize.c", "concat": "ev_requantize.c",
                 "lut": "ev_lut.c", "maxpool": "ev_pool.c", "avgpool": "ev_pool.c", "softmax": "ev_softmax.c",
                 "reshape": "ev_move.c", "transpose": "ev_move.c", "pad": "ev_move.c", "slice": "ev_move.c",
-                "layernorm": "ev_layernorm.c"}
+                "layernorm": "ev_layernorm.c", "wide": "ev_wide.c"}
 
 
 @dataclass
@@ -189,6 +189,8 @@ def conv_plan(program: Program, s: Step, ranges: dict[str, tuple[int, int]]) -> 
     x4, y4 = shape4(program, s, "x_shape4", s.inputs[0]), shape4(program, s, "y_shape4", s.outputs[0])
     w = program.consts[s.consts["weight"]]
     kh, kw = (int(w.shape[2]), int(w.shape[3])) if w.ndim == 4 else (1, int(w.shape[-1]))
+    if program.tensors[s.outputs[0]].dtype == "int16":
+        return ConvPlan("conv_s16", x4, y4, kh, kw)  # ev_wide.c: x - x_zp sums, no scratch
     p = s.params
     st, dil, pads, groups = p["strides"], p.get("dilations", [1, 1]), p["pads"], int(p["groups"])
     folded = safety.folded_bias(program, s, ranges)
@@ -294,10 +296,14 @@ class Emitter:
         if s.op not in SUPPORTED_OPS:
             raise UserError(f"step {s.name!r} has op {s.op!r}, which the C back end does not implement.")
         for name in s.inputs + s.outputs:
-            if self.p.tensors[name].dtype != "int8":
-                raise UserError(f"tensor {name!r} of step {s.name!r} is {self.p.tensors[name].dtype}; the C back end moves int8 activations only.")
+            dtype = self.p.tensors[name].dtype
+            writes = name in s.outputs
+            if dtype != "int8" and not (dtype == "int16" and (s.op in WIDE_OPS if writes else s.op in ("concat", "reshape"))):
+                raise UserError(f"tensor {name!r} of step {s.name!r} is {dtype}; the C back end moves int8 activations, "
+                                "and int16 ones only out of conv, fc, add, sub, mul, concat and reshape.")
         y = s.outputs[0]
         yt = self.p.tensors[y]
+        wide = yt.dtype == "int16"  # an int16-output step: the scalar kernels of ev_wide.c
         P = f"ev_p{i}"
         xs = [self.ptr(n) for n in s.inputs]
         yp = self.ptr(y)
@@ -315,8 +321,10 @@ class Emitter:
                 stride_h=st[0], stride_w=st[1], pad_t=pads[0], pad_l=pads[1], dil_h=dil[0], dil_w=dil[1],
                 groups=p["groups"], x_zp=p["x_zp"], y_zp=p["y_zp"], act_min=p["act_min"], act_max=p["act_max"],
                 rounding=self.rounding, **({"strip_w": cp.strip_w, "strip_h": cp.strip_h} if cp.scratch else {})) + ";")
-            self.kernels.add(cp.kernel)
-            if cp.kernel == "conv":
+            self.kernels.add("wide" if wide else cp.kernel)
+            if wide:
+                calls.append(f"ev_conv_s16(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
+            elif cp.kernel == "conv":
                 calls.append(f"ev_conv(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
             else:
                 wkey = s.consts["weight"]
@@ -337,8 +345,11 @@ class Emitter:
             decls.append(f"static const ev_fc_params {P} = " + init(
                 rows=rows, k=k, n=n_out, x_zp=p["x_zp"], y_zp=p["y_zp"], act_min=p["act_min"], act_max=p["act_max"],
                 rounding=self.rounding) + ";")
-            folded = safety.folded_bias(self.p, s, self.ranges)
-            if folded is None:
+            folded = None if wide else safety.folded_bias(self.p, s, self.ranges)
+            if wide:
+                self.kernels.add("wide")
+                calls.append(f"ev_fc_s16(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
+            elif folded is None:
                 self.kernels.add("fc")
                 calls.append(f"ev_fc(&{P}, {xs[0]}, {c['weight']}, {c.get('bias', 'NULL')}, {c['multiplier']}, {c['shift']}, {yp});")
             else:
@@ -352,13 +363,13 @@ class Emitter:
                 a_mult=p["a_mult"], a_shift=p["a_shift"], b_mult=p["b_mult"], b_shift=p["b_shift"],
                 y_mult=p["y_mult"], y_shift=p["y_shift"], act_min=p["act_min"], act_max=p["act_max"],
                 subtract=op == "sub", rounding=self.rounding) + ";")
-            calls.append(f"ev_add(&{P}, {xs[0]}, {xs[1]}, {yp});")
+            calls.append(f"ev_add{'_s16' if wide else ''}(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "mul":
             bc = bcast(s, self.p.tensors[s.inputs[0]].shape, self.p.tensors[s.inputs[1]].shape, yt.shape)
             decls.append(f"static const ev_mul_params {P} = " + init(
                 bc=bc, a_zp=p["a_zp"], b_zp=p["b_zp"], y_zp=p["y_zp"], left_shift=ls(p), y_mult=p["y_mult"],
                 y_shift=p["y_shift"], act_min=p["act_min"], act_max=p["act_max"], rounding=self.rounding) + ";")
-            calls.append(f"ev_mul(&{P}, {xs[0]}, {xs[1]}, {yp});")
+            calls.append(f"ev_mul{'_s16' if wide else ''}(&{P}, {xs[0]}, {xs[1]}, {yp});")
         elif op == "requantize":
             decls.append(f"static const ev_requantize_params {P} = " + init(
                 count=yt.size, x_zp=p["x_zp"], y_zp=p["y_zp"], left_shift=ls(p), mult=p["mult"], shift=p["shift"],
@@ -371,13 +382,15 @@ class Emitter:
             rows = []
             for name, q in zip(s.inputs, p["inputs"]):
                 inner = _prod(self.p.tensors[name].shape[axis:])
+                in_wide = {"wide": True} if self.p.tensors[name].dtype == "int16" else {}
                 rows.append(init(inner=inner, zp=q.get("zp", 0), mult=q.get("mult", 0), shift=q.get("shift", 0),
-                                 identity=bool(q.get("identity"))))
+                                 identity=bool(q.get("identity")), **in_wide))
             decls.append(f"static const ev_concat_input {P}_in[{len(rows)}] = {{{', '.join(rows)}}};")
             decls.append(f"static const ev_concat_params {P} = " + init(
                 n_inputs=len(rows), outer=outer, y_zp=p["y_zp"], left_shift=ls(p), rounding=self.rounding,
                 **{"in": f"{P}_in"}) + ";")
-            calls.append(f"{{ const int8_t *const xs[{len(xs)}] = {{{', '.join(xs)}}}; ev_concat(&{P}, xs, {yp}); }}")
+            calls.append(f"{{ const int8_t *const xs[{len(xs)}] = {{{', '.join(xs)}}}; "
+                         f"ev_concat{'_s16' if wide else ''}(&{P}, xs, {yp}); }}")
         elif op == "lut":
             calls.append(f"ev_lut({yt.size}, {c['table']}, {xs[0]}, {yp});")
         elif op in ("maxpool", "avgpool"):
@@ -405,7 +418,7 @@ class Emitter:
             calls.append(f"ev_softmax(&{P}, {c['exp_table']}, {xs[0]}, {yp});")
         elif op == "reshape":
             if yp != xs[0]:  # aliased by the planner: same bytes, nothing to move
-                calls.append(f"ev_copy({yt.size}, {xs[0]}, {yp});")
+                calls.append(f"ev_copy({yt.nbytes}, {xs[0]}, {yp});")
         elif op == "transpose":
             xsh = self.p.tensors[s.inputs[0]].shape
             perm = [int(v) % len(xsh) for v in p["perm"]]
@@ -442,7 +455,9 @@ class Emitter:
                 rows=yt.size // c_len, c=c_len, x_zp=p["x_zp"], y_zp=p["y_zp"], frac_bits=p["frac_bits"],
                 y_mult=p["y_mult"], y_shift=p["y_shift"], rounding=self.rounding, eps=p["eps"]) + ";")
             calls.append(f"ev_layernorm(&{P}, {c['gamma']}, {c['beta']}, {xs[0]}, {yp});")
-        if op not in ("conv", "fc"):
+        if wide and op in ("add", "sub", "mul", "concat"):
+            self.kernels.add("wide")
+        elif op not in ("conv", "fc"):
             self.kernels.add(op)
         return CStep(i, comment_safe(s.name), op, comment_safe(s.source), decls, calls, yp, yt.nbytes)
 
@@ -457,6 +472,6 @@ def emit(program: Program, plan: ArenaPlan) -> CModel:
     comments = {}
     for n in list(program.inputs) + list(program.outputs):
         t = program.tensors[n]
-        comments[n] = comment_safe(f"{n}: int8 {list(t.shape)}, scale {t.scale!r}, zero point {t.zero_point}")
+        comments[n] = comment_safe(f"{n}: {t.dtype} {list(t.shape)}, scale {t.scale!r}, zero point {t.zero_point}")
     arrays = sorted(e.arrays.values(), key=lambda a: a.name)
     return CModel(steps, arrays, ins, outs, plan.size, files, program.rounding, comments)

@@ -28,9 +28,12 @@ def _xmax(zp: int, lo: int = -128, hi: int = 127) -> int:
 
 def value_ranges(program: Program) -> dict[str, tuple[int, int]]:
     """int8 range each tensor can take: its producer's clamp where it has one (a fused ReLU
-    gives [y_zp, 127]), else the full int8 range. Tightens the conv/fc bounds."""
+    gives [y_zp, 127]), else the full int8 range. Tightens the conv/fc bounds. (int16
+    tensors feed only concat and reshape, which take their full range: not listed.)"""
     out: dict[str, tuple[int, int]] = {}
     for s in program.steps:
+        if program.tensors[s.outputs[0]].dtype == "int16":
+            continue
         if "act_min" in s.params and "act_max" in s.params:
             out[s.outputs[0]] = (max(-128, int(s.params["act_min"])), min(127, int(s.params["act_max"])))
     return out
@@ -110,10 +113,11 @@ def step_bound(program: Program, step: Step, ranges: dict[str, tuple[int, int]] 
         return _shifted(step, _xmax(p["x_zp"]), ls, "(x - x_zp) << left_shift")
     if op == "concat":
         worst = 0
-        for q in p["inputs"]:
+        for name, q in zip(step.inputs, p["inputs"]):
             if not q.get("identity"):
                 _check_multipliers(step, q["mult"], q["shift"])
-                worst = max(worst, _xmax(q["zp"]))
+                wide = program.tensors[name].dtype == "int16"
+                worst = max(worst, _xmax(q["zp"], -32768, 32767) if wide else _xmax(q["zp"]))
         return _shifted(step, worst, ls, "(x - zp) << left_shift")
     if op == "avgpool":
         kh, kw = p["kernel"]

@@ -5,7 +5,9 @@ constants) and its output feeds QuantizeLinear nodes. Each such node becomes one
 integer steps (edgevio/lower/program.py), with multipliers computed as TFLite does. A
 Q -> DQ -> Q chain with no op between becomes a requantize step (or an alias). A compute
 node that reads a float tensor nobody quantized would run in float: it is refused with a
-sentence naming the node, since the integer back ends have no float path.
+sentence naming the node, since the integer back ends have no float path. Q/DQ pairs with
+an int16 zero point (com.microsoft, as onnxruntime writes int16 at opset < 21) make int16
+tensors, which only the steps of program.WIDE_OPS write, and only concat and reshape read.
 """
 
 from __future__ import annotations
@@ -18,12 +20,14 @@ import numpy as np
 import onnx
 
 from edgevio.errors import UserError
-from edgevio.lower.program import Program, Step, Tensor
+from edgevio.lower.program import WIDE_OPS, Program, Step, Tensor
 from edgevio.onnxutil import attr, attr_str, graph_inputs, initializers, load_model, node_label, static_shapes
 from edgevio.refint import tflite_softmax
 from edgevio.refint.arith import DEFAULT_ROUNDING, INT32_MAX, ROUNDING_MODES, quantize_multiplier, quantize_multipliers
 
 ADD_LEFT_SHIFT = 20  # TFLite int8 ADD: inputs scaled by 2^20 before rescaling
+ACT_RANGE = {"int8": (-128, 127), "int16": (-32768, 32767)}
+WIDE_READERS = ("concat", "reshape")  # the steps that may read an int16 tensor
 
 
 def left_shift_for(bound: int) -> int:
@@ -143,9 +147,33 @@ class _Lowering:
         scale, zp = self._qparams(qnode)
         if scale.size != 1:
             raise self.fail(qnode, "activations must be quantized per tensor (got a per-axis scale).")
-        if zp.dtype != np.int8:
+        if zp.dtype == np.int16:
+            if int(zp.ravel()[0]) != 0:
+                raise self.fail(qnode, f"int16 activation zero point is {int(zp.ravel()[0])}; int16 tensors must be symmetric (zero point 0).")
+        elif zp.dtype != np.int8:
             raise self.fail(qnode, f"activation zero point has type {zp.dtype}; the Neural-ART takes int8 activations only (quantize with int8 activations).")
         return float(scale.ravel()[0]), int(zp.ravel()[0])
+
+    def act_dtype(self, qnode: onnx.NodeProto) -> str:
+        """int16 for a Q/DQ with an int16 zero point (edgevio quantize --output-bits 16), else int8."""
+        _, zp = self._qparams(qnode)
+        return "int16" if zp.dtype == np.int16 else "int8"
+
+    def act_range(self, y: str) -> dict[str, int]:
+        lo, hi = ACT_RANGE[self.tensors[y].dtype]
+        return {"act_min": lo, "act_max": hi}
+
+    def check_dtypes(self, node, steps) -> None:
+        """int16 tensors are written only by WIDE_OPS and read only by WIDE_READERS."""
+        for st in steps:
+            for name in st.outputs:
+                if self.tensors[name].dtype == "int16" and st.op not in WIDE_OPS:
+                    raise self.fail(node, f"writes the int16 tensor {name!r} with a {st.op} step; int16 tensors come from "
+                                          f"{', '.join(WIDE_OPS)} only (quantize with --output-bits 8).")
+            for name in st.inputs:
+                if self.tensors[name].dtype == "int16" and st.op not in WIDE_READERS:
+                    raise self.fail(node, f"reads the int16 tensor {name!r} with a {st.op} step; only concat and reshape "
+                                          "read int16 (quantize with --output-bits 8).")
 
     def add_tensor(self, name: str, shape, scale: float, zp: int, kind: str = "activation", dtype: str = "int8") -> str:
         if name not in self.tensors:
@@ -204,6 +232,8 @@ class _Lowering:
                 raise self.fail(dq, f"activation zero point has type {zp.dtype}; only int8 activations are supported.")
             shape = self.shape(src, dq) if src in self.shapes else self.shape(dq.output[0], dq)
             self.add_tensor(src, shape, float(scale.ravel()[0]), int(zp.ravel()[0]))
+        elif self.tensors[src].dtype != self.act_dtype(dq):
+            raise self.fail(dq, f"reads {src!r} as {self.act_dtype(dq)}, which is {self.tensors[src].dtype}.")
         return src
 
     def output_q(self, node: onnx.NodeProto, index: int = 0) -> tuple[str, float, int, list[onnx.NodeProto]]:
@@ -215,7 +245,7 @@ class _Lowering:
         if not qs or len(qs) != len(users) or out in graph_outs:
             raise self.fail(node, f"output {out!r} is not (only) quantized by QuantizeLinear; it would stay float, which the integer back end cannot do.")
         scale, zp = self.act_qparams(qs[0])
-        name = self.add_tensor(qs[0].output[0], self.shape(out, node), scale, zp)
+        name = self.add_tensor(qs[0].output[0], self.shape(out, node), scale, zp, dtype=self.act_dtype(qs[0]))
         return name, scale, zp, qs[1:]
 
     def emit(self, op: str, node: onnx.NodeProto, inputs, outputs, params=None, consts=None, suffix: str = "") -> Step:
@@ -244,10 +274,10 @@ class _Lowering:
         """Extra Q consumers of the same float tensor with other qparams: requantize steps."""
         for q in extra_qs:
             s2, zp2 = self.act_qparams(q)
-            if abs(s2 - s_y) <= 1e-12 * s_y and zp2 == zp_y:
+            if abs(s2 - s_y) <= 1e-12 * s_y and zp2 == zp_y and self.act_dtype(q) == self.tensors[y].dtype:
                 self.alias[q.output[0]] = y
                 continue
-            out = self.add_tensor(q.output[0], self.tensors[y].shape, s2, zp2)
+            out = self.add_tensor(q.output[0], self.tensors[y].shape, s2, zp2, dtype=self.act_dtype(q))
             self.emit_requantize(node, y, out, "_requant")
 
     def const_tensor(self, qc: QConst, node) -> str:
@@ -291,6 +321,7 @@ class _Lowering:
             n_steps = len(self.steps)
             try:
                 self._handler(node)(node)
+                self.check_dtypes(node, self.steps[n_steps:])
             except UserError as exc:
                 if not self.partial or getattr(exc, "model_defect", False):
                     raise
@@ -298,6 +329,7 @@ class _Lowering:
                 reason = str(exc).split(f"{node_label(node)}: ", 1)[-1].split(" (supported:")[0]
                 self._opaque(node, reason)
         self._outputs()
+        self.check_dtypes(None, self.steps)  # Q -> DQ -> Q chains' requantize steps too
         self._fuse_clamps()
         self._prune()
         self._share_consts()
@@ -349,9 +381,10 @@ class _Lowering:
             if qs and len(qs) == len(users):
                 try:
                     scale, zp = self.act_qparams(qs[0])
+                    dtype = self.act_dtype(qs[0])
                 except UserError:
-                    scale, zp = 1.0, 0
-                name = self.add_tensor(qs[0].output[0], shape, scale, zp)
+                    scale, zp, dtype = 1.0, 0, "int8"
+                name = self.add_tensor(qs[0].output[0], shape, scale, zp, dtype=dtype)
                 for q in qs[1:]:
                     self.alias[q.output[0]] = name
             else:
@@ -394,6 +427,8 @@ class _Lowering:
             if not qs or len(qs) != len(users):
                 raise UserError(f"{self.source}: model input {name!r} is not quantized by a QuantizeLinear node: the model is not a QDQ int8 model (run edgevio quantize first).")
             s, zp = self.act_qparams(qs[0])
+            if self.act_dtype(qs[0]) != "int8":
+                raise UserError(f"{self.source}: model input {name!r} is quantized to int16; model inputs must be int8.")
             q = self.add_tensor(qs[0].output[0], shape, s, zp, kind="input")
             self.inputs.append(q)
             self.float_inputs[name] = q
@@ -412,10 +447,10 @@ class _Lowering:
             raise self.fail(node, "quantizes a constant at run time; fold it into an int8 initializer.")
         s_y, zp_y = self.act_qparams(node)
         t = self.tensors[x]
-        if abs(t.scale - s_y) <= 1e-12 * s_y and t.zero_point == zp_y:
+        if abs(t.scale - s_y) <= 1e-12 * s_y and t.zero_point == zp_y and t.dtype == self.act_dtype(node):
             self.alias[node.output[0]] = x
             return
-        y = self.add_tensor(node.output[0], t.shape, s_y, zp_y)
+        y = self.add_tensor(node.output[0], t.shape, s_y, zp_y, dtype=self.act_dtype(node))
         self.emit_requantize(node, x, y)
 
     def _outputs(self) -> None:
@@ -496,7 +531,7 @@ class _Lowering:
         strides, pads, dil = self._window_attrs(node, spatial, x4, (kh, kw), y4)
         self.emit("conv", node, [x], [y], {
             "strides": strides, "pads": pads, "dilations": dil, "groups": int(attr(node, "group", 1)),
-            "x_zp": xt.zero_point, "y_zp": zp_y, "act_min": -128, "act_max": 127,
+            "x_zp": xt.zero_point, "y_zp": zp_y, **self.act_range(y),
             "x_shape4": list(x4), "y_shape4": list(y4)},
             {"weight": np.ascontiguousarray(w4.astype(np.int8)), "bias": bias, "multiplier": mult, "shift": shift})
         self.finish_output(node, y, s_y, zp_y, extra)
@@ -561,7 +596,7 @@ class _Lowering:
             raise self.fail(node, f"input width {xt.shape[-1]} does not match the weight's {w.data.shape[1]}.")
         bias, mult, shift = self._weights_bias(node, w, b_name, xt.scale, s_y, out_axis)
         self._check_acc(node, w.data, bias)
-        self.emit("fc", node, [x], [y], {"x_zp": xt.zero_point, "y_zp": zp_y, "act_min": -128, "act_max": 127},
+        self.emit("fc", node, [x], [y], {"x_zp": xt.zero_point, "y_zp": zp_y, **self.act_range(y)},
                   {"weight": np.ascontiguousarray(w.data.astype(np.int8)), "bias": bias, "multiplier": mult, "shift": shift})
         self.finish_output(node, y, s_y, zp_y, extra)
 
@@ -586,7 +621,7 @@ class _Lowering:
             ym, ysh = quantize_multiplier(twice_max / ((1 << ADD_LEFT_SHIFT) * s_y))
             params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "left_shift": ADD_LEFT_SHIFT,
                       "a_mult": am, "a_shift": ash, "b_mult": bm, "b_shift": bsh, "y_mult": ym, "y_shift": ysh}
-        params.update({"act_min": -128, "act_max": 127, "a_shape": list(ta.shape), "b_shape": list(tb.shape)})
+        params.update({**self.act_range(y), "a_shape": list(ta.shape), "b_shape": list(tb.shape)})
         self.emit(op, node, [a, b], [y], params)
         self.finish_output(node, y, s_y, zp_y, extra)
 
@@ -706,10 +741,11 @@ class _Lowering:
         rank = len(self.tensors[y].shape)
         axis = int(attr(node, "axis")) % rank
         per_input = []
-        ls = left_shift_for(255)
+        # |x - zp| <= 65535 for an int16 input (zero point 0: 32768), 255 for int8
+        ls = left_shift_for(65535 if any(self.tensors[x].dtype == "int16" for x in xs) else 255)
         for x in xs:
             t = self.tensors[x]
-            ident = abs(t.scale - s_y) <= 1e-12 * s_y and t.zero_point == zp_y
+            ident = abs(t.scale - s_y) <= 1e-12 * s_y and t.zero_point == zp_y and t.dtype == self.tensors[y].dtype
             m, sh = (0, 0) if ident else quantize_multiplier(t.scale / s_y / 2.0 ** ls)
             per_input.append({"zp": t.zero_point, "mult": m, "shift": sh, "identity": bool(ident)})
         self.emit("concat", node, xs, [y], {"axis": axis, "y_zp": zp_y, "left_shift": ls, "inputs": per_input})
@@ -811,8 +847,9 @@ class _Lowering:
     def _move(self, node, op: str, x: str, params: dict) -> None:
         xt = self.tensors[x]
         y, s_y, zp_y, extra = self.output_q(node)
-        same = abs(xt.scale - s_y) <= 1e-12 * s_y and xt.zero_point == zp_y
-        target = y if same else self.add_tensor(self.fresh(f"{y}_{op}"), self.tensors[y].shape, xt.scale, xt.zero_point)
+        same = abs(xt.scale - s_y) <= 1e-12 * s_y and xt.zero_point == zp_y and xt.dtype == self.tensors[y].dtype
+        target = y if same else self.add_tensor(self.fresh(f"{y}_{op}"), self.tensors[y].shape, xt.scale, xt.zero_point,
+                                                dtype=xt.dtype)
         self.emit(op, node, [x], [target], params)
         if not same:
             self.emit_requantize(node, target, y, "_requant")

@@ -68,7 +68,7 @@ layernorm   inputs [x (..., C)] normalized over the last axis, consts gamma int3
             the float gamma_c, beta_c * 2^F on one scale s_g and y_mult/shift from
             s_g 2^-F / y_scale. Bounds (checked at lowering): C <= 2^16, |n| < 2^15,
             |gamma| < 2^14, |beta| <= 2^29, so every product fits its integer type.
-reshape     inputs [x]: y = x with y's shape (pure data movement; same qparams).
+reshape     inputs [x]: y = x with y's shape (pure data movement; same qparams and dtype).
 transpose   inputs [x], params perm.
 pad         inputs [x], params pads (ONNX order: begins then ends, per axis), value (int8).
 slice       inputs [x], params starts, ends, steps: one entry per axis of x, normalized
@@ -77,6 +77,13 @@ slice       inputs [x], params starts, ends, steps: one entry per axis of x, nor
 left_shift (mul, requantize, concat, avgpool, softmax) is chosen at lowering so the shifted
 value still fits int32 (|v| << left_shift < 2^31): it gives "double" rounding's first
 rounding (SRDHM) enough bits; with "single" rounding it changes nothing.
+
+int16 outputs (quantize --output-bits 16, TFLite's 16x8 idea on the output head only): a
+tensor of dtype "int16" is symmetric (zero point 0) and is written only by conv, fc, add,
+sub, mul (act_min -32768, act_max 32767: the clamp narrows to int16), concat and reshape;
+read only by concat and reshape, or a program output. Every other input stays int8. concat
+takes int8 and int16 inputs alike (left_shift 14 when an input is int16: |x - zp| < 2^16).
+Tensor bytes count 2 per int16 element, little endian (host and Cortex-M alike).
 
 conv, maxpool and avgpool also carry x_shape4 / y_shape4: the (1, C, H, W) view of x and y
 (1-D: H = 1); reshape y to the y tensor's shape afterwards. The tensor table holds every
@@ -102,12 +109,14 @@ STEP_OPS = (
     "conv", "fc", "add", "sub", "mul", "requantize", "concat", "lut", "maxpool", "avgpool",
     "softmax", "reshape", "transpose", "pad", "slice", "layernorm",
 )
-DTYPES = ("int8", "int32")
+DTYPES = ("int8", "int16", "int32")
+WIDE_OPS = ("conv", "fc", "add", "sub", "mul", "concat", "reshape")  # the steps that may write int16
+ITEMSIZE = {"int8": 1, "int16": 2, "int32": 4, "float32": 4}
 
 
 @dataclass
 class Tensor:
-    """A named int8/int32 tensor. kind: input | output | activation | const."""
+    """A named int8/int16/int32 tensor. kind: input | output | activation | const."""
 
     name: str
     shape: tuple[int, ...]
@@ -122,7 +131,7 @@ class Tensor:
 
     @property
     def nbytes(self) -> int:
-        return self.size * (1 if self.dtype == "int8" else 4)
+        return self.size * ITEMSIZE.get(self.dtype, 4)
 
     def to_json(self) -> dict[str, Any]:
         return {"name": self.name, "shape": list(self.shape), "dtype": self.dtype,
@@ -173,7 +182,8 @@ def _jsonable(v: Any) -> Any:
 
 @dataclass
 class Program:
-    """Ordered integer steps plus tensor table; inputs/outputs are the model's I/O (int8)."""
+    """Ordered integer steps plus tensor table; inputs/outputs are the model's I/O (int8
+    inputs; int8 or int16 outputs)."""
 
     tensors: dict[str, Tensor]
     steps: list[Step]

@@ -9,6 +9,12 @@ biases with scale s_x * s_w[c]. Rules that keep the integer program cheap and ex
   lowering folds it into the op's clamp;
 - Softmax, Sigmoid and Tanh outputs use their calibrated range like any other tensor (not
   TFLite's fixed 1/256 grid): measured better SQNR where outputs stay far from 1 (README).
+- output_bits 16 (int16_tensors): each graph output, and the tensors its producers write
+  through pure data movement (Reshape/Flatten/Squeeze/Unsqueeze/Concat), is int16, symmetric
+  (zero point 0, as TFLite's int16 activations), when those producers are Conv/Gemm/MatMul/
+  Add/Sub/Mul; their inputs stay int8. At opset < 21 standard QuantizeLinear has no int16,
+  so these pairs are com.microsoft QuantizeLinear/DequantizeLinear, as onnxruntime's own
+  quantizer writes them.
 """
 
 from __future__ import annotations
@@ -28,6 +34,9 @@ SAME_QPARAMS = {"MaxPool", "GlobalMaxPool", "ReduceMax", "Reshape", "Flatten", "
                 "Slice", "Split", "Pad", "Identity"}
 BINARY = {"Add", "Sub", "Mul"}
 FUSABLE_PRODUCERS = {"Conv", "Gemm", "MatMul", "Add", "Sub", "Mul"}
+WIDE_PRODUCERS = {"Conv", "Gemm", "MatMul", "Add", "Sub", "Mul"}  # the steps with an int16-output kernel
+WIDE_MOVES = {"Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity"}
+MS_DOMAIN = "com.microsoft"
 INT32_MAX = 2**31 - 1
 BIAS_LIMIT = 2.0**30  # a quantized bias is kept below this, leaving headroom for the accumulation
 
@@ -64,6 +73,59 @@ def qparams_from_range(lo: float, hi: float, what: str = "an activation") -> QPa
     _check_scale(scale, what)
     zp = int(np.clip(np.rint(-128.0 - lo / scale), -128, 127))
     return QParams(scale, zp)
+
+
+def qparams16_from_range(lo: float, hi: float, what: str = "an activation") -> QParams:
+    """Symmetric int16 (zero point 0, levels -32767..32767), TFLite's int16 activations."""
+    amax = max(abs(float(lo)), abs(float(hi)))
+    if not np.isfinite(amax):
+        raise UserError(f"{what} has the non-finite range [{lo:g}, {hi:g}], which no int16 scale can cover.")
+    scale = float(np.float32(max(amax, 1e-9) / 32767.0))
+    _check_scale(scale, what)
+    return QParams(scale, 0)
+
+
+def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dict[str, QParams]
+                  ) -> tuple[list[str], dict[str, str]]:
+    """The tensors output_bits 16 makes int16 (in graph order), and for each graph output left
+    int8 the reason. A tensor is widened only when the int16 chain is its only reader."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    consumers: dict[str, list] = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    outputs = {o.name for o in model.graph.output}
+    wide: set[str] = set()
+
+    def widen(t: str) -> str | None:
+        node = producer.get(t)
+        if t not in qparams or node is None or not carried.get(node.name):
+            return "it is not an int8 tensor of the integer program"
+        op = node.op_type
+        if op in WIDE_PRODUCERS:
+            wide.add(t)
+            return None
+        sole = lambda x: x not in outputs and len(consumers.get(x, [])) == 1  # noqa: E731
+        if op in WIDE_MOVES:
+            why = widen(node.input[0]) if sole(node.input[0]) else "its input has other readers"
+            if why is None:
+                wide.add(t)
+            return why
+        if op == "Concat":  # inputs it cannot widen stay int8: concat requantizes them to int16
+            for x in node.input:
+                if x in qparams and sole(x):
+                    widen(x)
+            wide.add(t)
+            return None
+        return f"its producer {node.name} ({op}) has no int16-output kernel"
+
+    kept: dict[str, str] = {}
+    for o in model.graph.output:
+        why = widen(o.name)
+        if why is not None:
+            kept[o.name] = why
+    order = [o for n in model.graph.node for o in n.output if o in wide]
+    return order, kept
 
 
 def why_not_quantizable(node: onnx.NodeProto, consts: dict[str, np.ndarray], shapes) -> str | None:
@@ -150,8 +212,9 @@ class QDQBuilder:
     """Inserts QuantizeLinear/DequantizeLinear pairs and quantized constants into a float model."""
 
     def __init__(self, model: onnx.ModelProto, consts: dict[str, np.ndarray], per_tensor_weights: bool,
-                 fixed: dict[str, tuple[np.ndarray, np.ndarray]] | None = None):
+                 fixed: dict[str, tuple[np.ndarray, np.ndarray]] | None = None, wide: set[str] | None = None):
         self.model = model
+        self.wide = wide or set()  # activations quantized to int16 (com.microsoft Q/DQ)
         self.consts = consts
         self.per_tensor = per_tensor_weights
         self.fixed = fixed or {}
@@ -217,21 +280,25 @@ class QDQBuilder:
     def activation_pair(self, tensor: str, qp: QParams, source: str) -> tuple[list[onnx.NodeProto], str, str]:
         """Q(source) -> tensor_quantized -> DQ -> returns the DQ output name for consumers."""
         sname, zname = tensor + "_scale", tensor + "_zero_point"
+        wide = tensor in self.wide
         self.new_inits[sname] = np.array(qp.scale, dtype=np.float32)
-        self.new_inits[zname] = np.array(qp.zero_point, dtype=np.int8)
+        self.new_inits[zname] = np.array(qp.zero_point, dtype=np.int16 if wide else np.int8)
         qname = tensor + "_quantized"
         dq_out = tensor + "_dequantized"
-        q = helper.make_node("QuantizeLinear", [source, sname, zname], [qname], name=tensor + "_QuantizeLinear")
-        dq = helper.make_node("DequantizeLinear", [qname, sname, zname], [dq_out], name=tensor + "_DequantizeLinear")
+        domain = {"domain": MS_DOMAIN} if wide else {}
+        q = helper.make_node("QuantizeLinear", [source, sname, zname], [qname], name=tensor + "_QuantizeLinear", **domain)
+        dq = helper.make_node("DequantizeLinear", [qname, sname, zname], [dq_out], name=tensor + "_DequantizeLinear", **domain)
         return [q, dq], qname, dq_out
 
 
 def build_qdq_model(model: onnx.ModelProto, quantizable: dict[str, bool], qparams: dict[str, QParams],
                     consts: dict[str, np.ndarray], per_tensor_weights: bool,
-                    fixed: dict[str, tuple[np.ndarray, np.ndarray]] | None = None) -> onnx.ModelProto:
+                    fixed: dict[str, tuple[np.ndarray, np.ndarray]] | None = None,
+                    wide: set[str] | None = None) -> onnx.ModelProto:
     """Return the QDQ model. `quantizable` maps node names to True for nodes carried in int8;
-    `fixed` maps weight names to learned (scale, int8 levels) that replace nearest rounding."""
-    b = QDQBuilder(model, consts, per_tensor_weights, fixed)
+    `fixed` maps weight names to learned (scale, int8 levels) that replace nearest rounding;
+    `wide` names the activations quantized to int16 (their qparams symmetric int16)."""
+    b = QDQBuilder(model, consts, per_tensor_weights, fixed, wide)
     graph_outputs = {o.name for o in model.graph.output}
     rename: dict[str, str] = {}     # float tensor -> DQ output consumers read
     out_nodes: list[onnx.NodeProto] = []
@@ -272,6 +339,8 @@ def build_qdq_model(model: onnx.ModelProto, quantizable: dict[str, bool], qparam
     inits += [numpy_helper.from_array(np.asarray(v), k) for k, v in sorted(b.new_inits.items())]
     graph = helper.make_graph(nodes, model.graph.name or "edgevio", list(graph_inputs(model)), list(model.graph.output), inits)
     opset = [helper.make_opsetid(o.domain, max(o.version, 13) if o.domain in ("", "ai.onnx") else o.version) for o in model.opset_import]
+    if b.wide and not any(o.domain == MS_DOMAIN for o in opset):
+        opset.append(helper.make_opsetid(MS_DOMAIN, 1))
     out = helper.make_model(graph, opset_imports=opset, producer_name="edgevio")
     out.ir_version = model.ir_version
     return out

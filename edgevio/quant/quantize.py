@@ -26,6 +26,8 @@ from edgevio.quant.prepare import prepare
 
 DEFAULT_METHOD = "minmax"
 DEFAULT_PERCENTILE = 99.99
+DEFAULT_OUTPUT_BITS = 16
+OUTPUT_BITS = (8, 16)
 
 
 def _name_nodes(model: onnx.ModelProto) -> None:
@@ -149,6 +151,17 @@ def measure_sqnr(float_model, qdq_model, tensors: list[str], data: dict[str, np.
 HELDBACK_SAMPLES = 2048
 
 
+def widen_outputs(model, carried, qparams, ranges, output_bits: int):
+    """--output-bits 16: the int16 tensors (qdq.int16_tensors), their symmetric int16
+    qparams put into `qparams`, and the graph outputs left int8 with the reason."""
+    if output_bits == 8:
+        return set(), {}
+    wide, kept = qdq.int16_tensors(model, carried, qparams)
+    for t in wide:
+        qparams[t] = qdq.qparams16_from_range(*ranges[t], what=f"tensor {t!r}")
+    return set(wide), kept
+
+
 def _corrected_biases(model, carried, qparams, consts, per_tensor, calib, n, shapes, batch, fixed=None):
     wl = layers.weight_layers(model, carried, qparams, consts, per_tensor)
     inputs = layers.layer_inputs(model, wl, calib, n, shapes, batch)
@@ -161,7 +174,7 @@ def _shapes(model: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
 
 
 def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile: float, per_tensor: bool,
-                  batch: int, bias_correction: bool, path: str = "the calibration data") -> float:
+                  batch: int, bias_correction: bool, path: str = "the calibration data", output_bits: int = 8) -> float:
     """Worst output SQNR (dB) of `model` quantized (ranges, and bias correction when asked)
     from 4/5 of the calibration samples, measured on the other fifth: how a choice
     generalizes, not how well it fits the samples it was made on."""
@@ -174,11 +187,12 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
     carried, _, tensors = plan(model, shapes, consts)
     stats = calibrate.collect(model, tensors, fit_d, method, batch, path=path)
     methods = auto_methods(model, tensors, fit_d, percentile, batch) if method == "auto" else None
-    qparams, _, _ = assign_qparams(model, carried, stats, method, percentile, methods)
+    qparams, ranges, _ = assign_qparams(model, carried, stats, method, percentile, methods)
+    wide, _ = widen_outputs(model, carried, qparams, ranges, output_bits)
     if bias_correction:
         biases, _ = _corrected_biases(model, carried, qparams, consts, per_tensor, fit_d, len(fit), shapes, batch)
         consts = {**consts, **biases}
-    qmodel = qdq.build_qdq_model(model, carried, qparams, consts, per_tensor)
+    qmodel = qdq.build_qdq_model(model, carried, qparams, consts, per_tensor, wide=wide)
     outs = [o.name for o in model.graph.output if o.name in tensors]
     sq = measure_sqnr(model, qmodel, outs, val_d, batch)
     return min(sq.values()) if sq else float("inf")
@@ -187,15 +201,19 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
 def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Path, method: str = DEFAULT_METHOD,
              percentile: float = DEFAULT_PERCENTILE, per_tensor: bool = False, batch: int = 64,
              sqnr: bool = True, input_shapes: dict[str, tuple[int, ...]] | None = None, equalization: str = "off",
-             adaround_iters: int = 0, bias_correction: str = "off") -> dict[str, Any]:
+             adaround_iters: int = 0, bias_correction: str = "off",
+             output_bits: int = DEFAULT_OUTPUT_BITS) -> dict[str, Any]:
     """Quantize `model_path` with the calibration set; write the QDQ model atomically; return the report.
-    `input_shapes` fixes the dynamic dimensions of the named inputs first (--input-shape)."""
+    `input_shapes` fixes the dynamic dimensions of the named inputs first (--input-shape);
+    `output_bits` 16 makes the graph outputs int16 where their producers allow (qdq.int16_tensors)."""
     t0 = time.perf_counter()
     if method not in calibrate.METHODS:
         raise UserError(f"calibration method {method!r} is not one of {', '.join(calibrate.METHODS)}.")
     for what, v in (("equalization", equalization), ("bias correction", bias_correction)):
         if v not in ("auto", "on", "off"):
             raise UserError(f"{what} {v!r} is not one of auto, on, off.")
+    if output_bits not in OUTPUT_BITS:
+        raise UserError(f"output bits {output_bits} is not one of 8, 16.")
     if adaround_iters < 0:
         raise UserError(f"AdaRound iterations {adaround_iters} must be 0 (off) or more.")
     if not 50.0 < percentile <= 100.0:
@@ -229,7 +247,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         for eq in eq_opts:
             for bc in bc_opts:
                 sq = heldback_sqnr(eq_model if eq else prepared, calib, n, method, percentile, per_tensor, batch, bc,
-                                   path=str(calib_path))
+                                   path=str(calib_path), output_bits=output_bits)
                 trials.append({"equalization": eq, "bias_correction": bc, "heldback_sqnr_db": sq})
         best = max(trials, key=lambda t: (t["heldback_sqnr_db"], -t["equalization"] - t["bias_correction"]))
         steps["selection"] = {"trials": trials, "chosen": {k: best[k] for k in ("equalization", "bias_correction")},
@@ -252,6 +270,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         steps["range_methods"] = {"seconds": round(time.perf_counter() - t1, 3),
                                   "count": {m: sum(v == m for v in methods.values()) for m in calibrate.RANGE_METHODS}}
     qparams, ranges, fused = assign_qparams(prepared, carried, stats, method, percentile, methods)
+    wide, kept_int8 = widen_outputs(prepared, carried, qparams, ranges, output_bits)
     fixed: dict = {}
     weight_consts = consts
     if adaround_iters > 0 or use_bc:
@@ -269,7 +288,7 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
             biases, recs = biascorr.correct_biases(wl, inputs, consts, per_tensor, fixed)
             weight_consts = {**consts, **biases}
             steps["bias_correction"] = {"seconds": round(time.perf_counter() - t1, 3), "layers": recs}
-    qmodel = qdq.build_qdq_model(prepared, carried, qparams, weight_consts, per_tensor, fixed)
+    qmodel = qdq.build_qdq_model(prepared, carried, qparams, weight_consts, per_tensor, fixed, wide)
     try:
         onnx.checker.check_model(qmodel)
     except Exception as exc:  # a bug of ours, not the user's input: say so plainly
@@ -303,9 +322,13 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
         "float_nodes": [{"node": k, "op": op_of[k], "reason": v} for k, v in reasons.items()],
         "tensors": {t: {"range": [float(ranges[t][0]), float(ranges[t][1])], "scale": qparams[t].scale,
                         **({"range_method": methods[t]} if methods and t in methods else {}),
-                        "zero_point": qparams[t].zero_point, "sqnr_db": sq.get(t)} for t in tensors},
+                        "zero_point": qparams[t].zero_point, "bits": 16 if t in wide else 8,
+                        "sqnr_db": sq.get(t)} for t in tensors},
         "layers": layer_out,
         "output_sqnr_db": {o.name: sq.get(o.name) for o in prepared.graph.output},
+        "output_bits": output_bits,
+        "int16_outputs": [o.name for o in prepared.graph.output if o.name in wide],
+        "int8_outputs": {k: v for k, v in kept_int8.items()},
         "steps": steps,
         "seconds": round(t_quant, 3),
     }
@@ -378,8 +401,12 @@ def format_report(r: dict[str, Any], top: int | None = None) -> str:
         lines.append(f"({len(layers) - len(shown)} of {len(layers)} layers not shown"
                      + (f"; these are the {len(shown)} of lowest SQNR" if shown else "") + ")")
     lines += format_steps(r.get("steps", {}))
+    wide = set(r.get("int16_outputs", []))
     for name, v in r["output_sqnr_db"].items():
-        lines.append(f"output {name}: SQNR {v:.1f} dB" if v is not None else f"output {name}: float (not quantized)")
+        bits = " (int16)" if name in wide else ""
+        lines.append(f"output {name}{bits}: SQNR {v:.1f} dB" if v is not None else f"output {name}: float (not quantized)")
+    for name, why in r.get("int8_outputs", {}).items():
+        lines.append(f"output {name} stays int8 with --output-bits 16: {why}")
     if r["float_nodes"]:
         lines.append(f"left in float ({len(r['float_nodes'])}): later stages will flag these:")
         for f in r["float_nodes"]:

@@ -57,7 +57,7 @@ def _step_binder(prog: Program, step: Step):
     biased form (see kernels.fc_runner) when asked; None where it has no such path. Else None."""
     c = {role: prog.consts[key] for role, key in step.consts.items()}
     params, rounding = step.params, prog.rounding
-    if step.op == "fc":
+    if step.op == "fc" and prog.tensors[step.outputs[0]].dtype == "int8":
         def bind_fc(x_shape, budget, biased_in=False, biased_out=False):
             plan = K.fc_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], params, rounding,
                              biased_input=biased_in)
@@ -95,7 +95,8 @@ def _step_kernel(prog: Program, step: Step):
     if op == "requantize":
         return lambda xs, n: K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding, p["left_shift"])
     if op == "concat":
-        return lambda xs, n: K.concat(xs, p, rounding)
+        wide = prog.tensors[step.outputs[0]].dtype == "int16"
+        return lambda xs, n: K.concat(xs, p, rounding, wide)
     if op == "lut":
         table = K.lut_plan(c["table"])
         return lambda xs, n: K.lut_planned(xs[0], table)
@@ -150,6 +151,7 @@ class Session:
         self.const_ids = _const_ids(prog)
         self.inputs, self.outputs = list(prog.inputs), list(prog.outputs)
         self.shapes_by_name = {k: tuple(t.shape) for k, t in prog.tensors.items()}
+        self.dtypes = {k: np.int16 if t.dtype == "int16" else np.int8 for k, t in prog.tensors.items()}
         self.sample_shapes = [(k, sample_shape(self.shapes_by_name[k])) for k in self.inputs]
         self.activations = [k for k, t in prog.tensors.items() if t.kind != "const"]
         # The kernels read their steps' parameters when they run: they get copies, so that
@@ -187,7 +189,7 @@ class Session:
         n = _check_inputs(self.inputs, self.shapes_by_name, inputs)
         names = self.activations if keep_all else self.outputs
         if n == 0:
-            return {k: np.zeros((0,) + sample_shape(self.shapes_by_name[k]), np.int8) for k in names}
+            return {k: np.zeros((0,) + sample_shape(self.shapes_by_name[k]), self.dtypes[k]) for k in names}
         block = max(1, _BLOCK_ELEMENTS // max(self.per_sample, 1))
         if not keep_all and n > block:
             parts = [self.run({k: inputs[k][i:i + block] for k in self.inputs}, threads=threads)
@@ -301,7 +303,7 @@ class _Bound:
     def _generic(run, args, o, n, shape):
         def call(vals):
             y = run([vals[a] for a in args], n).reshape(shape)
-            vals[o] = y if y.dtype == np.int8 and y.flags.c_contiguous else np.ascontiguousarray(y, dtype=np.int8)
+            vals[o] = y if y.dtype in _ACT_DTYPES and y.flags.c_contiguous else _contiguous(y)
         return call
 
     @staticmethod
@@ -357,10 +359,18 @@ def _execute(env: dict[str, np.ndarray], n: int | None, sess: Session, free: boo
     for (run, inputs, output, rest), shape, dead in zip(sess.steps, sess.shapes, sess.dead_after):
         y = run([env[name] for name in inputs], n)
         y = y.reshape(shape if n is None else (n,) + rest)
-        env[output] = y if y.dtype == np.int8 and y.flags.c_contiguous else np.ascontiguousarray(y, dtype=np.int8)
+        env[output] = y if y.dtype in _ACT_DTYPES and y.flags.c_contiguous else _contiguous(y)
         if free:
             for name in dead:
                 del env[name]
+
+
+_ACT_DTYPES = (np.dtype(np.int8), np.dtype(np.int16))
+
+
+def _contiguous(y: np.ndarray) -> np.ndarray:
+    """A step's result as a contiguous activation: int16 stays int16 (program.py), else int8."""
+    return np.ascontiguousarray(y, dtype=np.int16 if y.dtype == np.int16 else np.int8)
 
 
 def _const_env(prog: Program) -> dict[str, np.ndarray]:
@@ -466,7 +476,7 @@ def quantize_inputs(prog: Program, float_inputs: dict[str, np.ndarray]) -> dict[
 
 
 def dequantize_outputs(prog: Program, int8_outputs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """int8 program outputs -> float model outputs (scale * (q - zp)), keyed by float name."""
+    """int8 (or int16) program outputs -> float model outputs (scale * (q - zp)), keyed by float name."""
     out = {}
     for fname, qname in prog.float_outputs.items():
         t = prog.tensors[qname]

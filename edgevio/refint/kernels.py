@@ -72,7 +72,14 @@ except ImportError:  # numpy < 2
 
 
 def _clamp8(v: np.ndarray, lo: int = -128, hi: int = 127) -> np.ndarray:
-    return np.clip(v, lo, hi).astype(np.int8)
+    """Clamp to [lo, hi] and narrow: to int8, or to int16 for a range past int8's (the
+    act_min/act_max of a step writing an int16 tensor, see program.py)."""
+    return np.clip(v, lo, hi).astype(np.int8 if -128 <= lo and hi <= 127 else np.int16)
+
+
+def _wide(p) -> bool:
+    """Whether a step's clamp range is int16's (it writes an int16 tensor)."""
+    return int(p.get("act_min", -128)) < -128 or int(p.get("act_max", 127)) > 127
 
 
 def _out_size(xp: np.ndarray, kernel, strides, dilations) -> tuple[int, int]:
@@ -152,10 +159,15 @@ class _Requant:
 
     def __init__(self, bias, multiplier, shift, p, rounding, bound, shape):
         self.y_zp, self.act_min, self.act_max = int(p["y_zp"]), int(p["act_min"]), int(p["act_max"])
+        self.dtype = np.int16 if _wide(p) else np.int8
         t = 31 - shift.astype(np.int64)
         t_max = int(t.max(initial=0))
         self.mode = "int"
         bound_max = int(np.max(bound)) if np.size(bound) else 0
+        if self.dtype == np.int16:  # int16 output (a graph output head): the general exact path
+            self.bias = bias.astype(np.float64).reshape(shape)
+            self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
+            return
         if rounding == "double" and int(shift.max(initial=0)) <= 0 and self._fuse_double(bias, multiplier, shift, bound, shape):
             return
         if rounding == "double" and int(shift.max(initial=0)) <= 0 and bound_max < FLOAT_EXACT_BOUND:
@@ -455,7 +467,7 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     cols, out_hw, pitch = _im2col(xp, weight_shape[2:], p["strides"], p["dilations"], plan.dtype)
     length = cols.shape[-1]
     acc = _product(plan, cols.reshape(g, -1, n * length))
-    y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), np.int8))
+    y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), plan.requant.dtype))
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
 
 
@@ -486,7 +498,7 @@ def _depthwise_stride1(xp: np.ndarray, plan: _Gemm, kernel, dilations) -> np.nda
             else:
                 np.multiply(src[:, off:off + length], col, out=term)
                 head += term
-    y = plan.requant(acc.reshape(c, n, hp * wp), out=_scratch("y", (c, n, hp * wp), np.int8))
+    y = plan.requant(acc.reshape(c, n, hp * wp), out=_scratch("y", (c, n, hp * wp), plan.requant.dtype))
     return np.array(y.reshape(c, n, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3))
 
 
@@ -729,7 +741,7 @@ _MUL_PARAMS = ("a_zp", "b_zp", "y_zp", "left_shift", "y_mult", "y_shift", "act_m
 
 def add_sub(a, b, p, rounding, subtract=False):
     key = _scalars(p, _ADD_PARAMS)
-    if key is None or not _is_int8(a, b):
+    if key is None or not _is_int8(a, b) or _wide(p):
         return _add_sub_direct(a, b, p, rounding, subtract)
     table = _table(("add_sub", rounding, subtract) + key, lambda: _add_sub_direct(
         _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, subtract))
@@ -747,7 +759,7 @@ def _add_sub_direct(a, b, p, rounding, subtract=False):
 
 def mul(a, b, p, rounding):
     key = _scalars(p, _MUL_PARAMS)
-    if key is None or not _is_int8(a, b):
+    if key is None or not _is_int8(a, b) or _wide(p):
         return _mul_direct(a, b, p, rounding)
     table = _table(("mul", rounding) + key, lambda: _mul_direct(
         _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
@@ -775,14 +787,21 @@ def _requantize_direct(x, zp_in, zp_out, mult, shift, rounding, left_shift=0):
     return _clamp8(y + zp_out)
 
 
-def concat(xs, p, rounding):
+def concat(xs, p, rounding, wide: bool = False):
+    """wide: y is int16 (its inputs int8 or int16), each requantized input saturated to int16."""
     parts = []
     n = max(x.shape[0] for x in xs if x.ndim == xs[0].ndim)
     # a const input has batch 1: repeat it for every sample
     xs = [np.broadcast_to(x, (n,) + x.shape[1:]) if x.shape[0] == 1 else x for x in xs]
     for x, q in zip(xs, p["inputs"]):
-        parts.append(x if q["identity"] else requantize(x, q["zp"], p["y_zp"], q["mult"], q["shift"], rounding, p["left_shift"]))
-    return np.concatenate(parts, axis=p["axis"])
+        if q["identity"]:
+            parts.append(x)
+        elif wide:
+            y = _rq(x.astype(np.float64) - q["zp"], q["mult"], q["shift"], rounding, p["left_shift"])
+            parts.append(_clamp8(y + p["y_zp"], -32768, 32767))
+        else:
+            parts.append(requantize(x, q["zp"], p["y_zp"], q["mult"], q["shift"], rounding, p["left_shift"]))
+    return np.concatenate(parts, axis=p["axis"]).astype(np.int16 if wide else np.int8, copy=False)
 
 
 def lut(x, table):

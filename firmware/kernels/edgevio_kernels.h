@@ -88,7 +88,7 @@ typedef struct {
 void ev_requantize(const ev_requantize_params *p, const int8_t *x, int8_t *y);
 
 typedef struct {
-    int32_t inner, zp, mult, shift, identity;
+    int32_t inner, zp, mult, shift, identity, wide; /* wide: this input is int16 (ev_concat_s16) */
 } ev_concat_input;
 
 typedef struct {
@@ -97,6 +97,17 @@ typedef struct {
 } ev_concat_params;
 
 void ev_concat(const ev_concat_params *p, const int8_t *const *xs, int8_t *y);
+
+/* int16-output forms (ev_wide.c, scalar): y holds little-endian int16 values in int8_t
+ * bytes (2 per element); act_min/act_max are int16's. ev_conv_s16 and ev_fc_s16 take the
+ * unfolded bias (may be NULL) and ev_conv's weight layout. */
+void ev_fc_s16(const ev_fc_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+               const int32_t *mult, const int32_t *shift, int8_t *y);
+void ev_conv_s16(const ev_conv_params *p, const int8_t *x, const int8_t *w, const int32_t *bias,
+                 const int32_t *mult, const int32_t *shift, int8_t *y);
+void ev_add_s16(const ev_add_params *p, const int8_t *a, const int8_t *b, int8_t *y);
+void ev_mul_s16(const ev_mul_params *p, const int8_t *a, const int8_t *b, int8_t *y);
+void ev_concat_s16(const ev_concat_params *p, const int8_t *const *xs, int8_t *y);
 
 void ev_lut(int32_t count, const int8_t *table, const int8_t *x, int8_t *y);
 
