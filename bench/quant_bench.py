@@ -9,8 +9,9 @@ measured in the same run on the same work:
   best of >= 7 runs and ~0.2 s; onnxruntime with its default threads, and with one);
 - issue 13: held-out output SQNR of edgevio's methods (plain MinMax, the default;
   --bias-correction auto, which uses bias correction when it raises SQNR on held-back
-  calibration samples; that with AdaRound) against quantize_static MinMax and Entropy on the same calibration set,
-  with each one's quantize time.
+  calibration samples; that with --output-bits 8 instead of the default int16 graph outputs;
+  that with AdaRound) against quantize_static MinMax and Entropy on the same calibration set,
+  with each one's quantize time. `--models a,b` limits the models.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ ADAROUND_ITERS = 200
 VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
+    "default_out8": {"bias_correction": "auto", "output_bits": 8},
     "default+adaround": {"adaround_iters": ADAROUND_ITERS},
 }
 
@@ -208,9 +210,9 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
 
 
 def format_methods(rows: list[dict]) -> str:
-    out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that + AdaRound | ORT MinMax | ORT Entropy "
-           "| bias-correction auto - best ORT | it chose |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
+           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = max(r["ort_sqnr_db_minmax"], r["ort_sqnr_db_entropy"])
         chosen = r.get("chosen_default") or {}
@@ -284,7 +286,8 @@ def format_rows(rows: list[dict]) -> str:
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
     if "--methods" in sys.argv:
-        print(format_methods(run_methods(quick)))
+        picked = sys.argv[sys.argv.index("--models") + 1].split(",") if "--models" in sys.argv else METHOD_MODELS
+        print(format_methods(run_methods(quick, tuple(picked))))
     else:
         print(format_rows(run(quick)))
         print()

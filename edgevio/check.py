@@ -238,11 +238,16 @@ def rules(profile: TargetProfile) -> dict[str, _Rule]:
     return table
 
 
+WIDE_REASON = "int16 tensor (quantize --output-bits 16): the Neural-ART takes int8 activations only"
+
+
 def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str) -> dict[str, Any]:
     """The unit a step runs on and why: the reasons are the failed constraints' sentences."""
     facts = step_facts(prog, step)
     if step.op == "cpu":
         return {"unit": "cpu", "reasons": [f"{step.params['onnx_op']}: {step.params['reason']}"], "notes": [], "facts": facts}
+    if any(prog.tensors[n].dtype == "int16" for n in step.inputs + step.outputs):
+        return {"unit": "cpu", "reasons": [WIDE_REASON], "notes": [], "facts": facts}
     if not table:
         return {"unit": default_unit, "reasons": [], "notes": [], "facts": facts}
     rule = table.get(step.op)
@@ -371,6 +376,7 @@ def check(prog: Program, profile: TargetProfile) -> dict[str, Any]:
         # nodes edgevio has no integer lowering for: compile refuses the model until they go
         "unlowered_steps": len(unlowered),
         "npu_target": any(r.unit == "npu" for r in table.values()),
+        "int16_outputs": [n for n in prog.outputs if prog.tensors[n].dtype == "int16"],
     }
     return {"target": profile.name, "rounding": prog.rounding, "cost_model": cost, "summary": summary,
             "memory": memory, "steps": steps}
@@ -402,6 +408,9 @@ def render(report: dict[str, Any], model: str, top: int | None = None) -> str:
     if s["unlowered_steps"]:
         lines.append(f"{s['unlowered_steps']} step(s) have no integer lowering in edgevio (op 'cpu' above, in float on "
                      "the CPU where ST's tools would put them): edgevio compile refuses the model until they are replaced")
+    if s.get("int16_outputs"):
+        lines.append(f"int16 outputs ({len(s['int16_outputs'])}): {', '.join(s['int16_outputs'])}; the steps writing "
+                     "them run on the CPU (2 bytes per element)")
     if s["estimated_us"] is None:
         lines.append("no latency estimate: the target profile has no [cost] section")
     else:

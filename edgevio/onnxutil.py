@@ -164,11 +164,40 @@ def initializers(model: onnx.ModelProto) -> dict[str, np.ndarray]:
 
 
 def static_shapes(model: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
-    """Shapes of every tensor whose dimensions are all known after ONNX shape inference."""
+    """Shapes of every tensor whose dimensions are all known after ONNX shape inference.
+    onnx has no shape function for com.microsoft QuantizeLinear/DequantizeLinear (int16
+    pairs, quantize --output-bits 16): their outputs take their inputs' shapes, and
+    inference runs again past them."""
+    inferred = _known_shapes(model)
+    pairs = [n for n in model.graph.node if n.domain == "com.microsoft"
+             and n.op_type in ("QuantizeLinear", "DequantizeLinear") and n.input and n.output]
+    for _ in range(len(pairs)):  # each pass crosses at least one more pair
+        shapes = _shapes_of(inferred)
+        add = [(n, shapes[n.input[0]]) for n in pairs if n.output[0] not in shapes and n.input[0] in shapes]
+        if not add:
+            break
+        model = _with_value_info(model, add)
+        inferred = _known_shapes(model)
+    return _shapes_of(inferred)
+
+
+def _known_shapes(model: onnx.ModelProto) -> onnx.ModelProto:
     try:
-        inferred = onnx.shape_inference.infer_shapes(model, strict_mode=False, data_prop=True)
+        return onnx.shape_inference.infer_shapes(model, strict_mode=False, data_prop=True)
     except Exception:
-        inferred = model
+        return model
+
+
+def _with_value_info(model: onnx.ModelProto, add) -> onnx.ModelProto:
+    out = onnx.ModelProto()
+    out.CopyFrom(model)
+    for node, shape in add:
+        elem = onnx.TensorProto.INT16 if node.op_type == "QuantizeLinear" else onnx.TensorProto.FLOAT
+        out.graph.value_info.append(onnx.helper.make_tensor_value_info(node.output[0], elem, list(shape)))
+    return out
+
+
+def _shapes_of(inferred: onnx.ModelProto) -> dict[str, tuple[int, ...]]:
     shapes: dict[str, tuple[int, ...]] = {}
     for vi in list(inferred.graph.input) + list(inferred.graph.value_info) + list(inferred.graph.output):
         tt = vi.type.tensor_type

@@ -45,9 +45,10 @@ def ort_run(model, inputs: dict[str, np.ndarray], outputs: list[str] | None = No
 
 
 def requantize_float(prog: Program, tensor: str, values: np.ndarray) -> np.ndarray:
-    """Float values already on the tensor's grid -> its int8 codes."""
+    """Float values already on the tensor's grid -> its int8 (or int16) codes."""
     t = prog.tensors[tensor]
-    return np.clip(np.rint(values / np.float32(t.scale)) + t.zero_point, -128, 127).astype(np.int16)
+    lo, hi = (-32768, 32767) if t.dtype == "int16" else (-128, 127)
+    return np.clip(np.rint(values / np.float32(t.scale)) + t.zero_point, lo, hi).astype(np.int32)
 
 
 def agreement(a: np.ndarray, b: np.ndarray) -> tuple[int, float]:

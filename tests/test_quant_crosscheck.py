@@ -26,11 +26,13 @@ def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
 
 
 def _isolated_step_agreement(qpath, prog: Program, data, rounding):
-    """Feed each step onnxruntime's own int8 inputs: the kernel-level cross-check."""
+    """Feed each step onnxruntime's own int8 (int16) inputs: the kernel-level cross-check."""
     model = onnx.load(str(qpath))
     names = [t for t, v in prog.tensors.items() if v.kind != "const"]
     have = {o.name for o in model.graph.output}
-    model.graph.output.extend(onnx.helper.make_tensor_value_info(t, onnx.TensorProto.INT8, None) for t in names if t not in have)
+    elem = {"int8": onnx.TensorProto.INT8, "int16": onnx.TensorProto.INT16}
+    model.graph.output.extend(onnx.helper.make_tensor_value_info(t, elem[prog.tensors[t].dtype], None)
+                              for t in names if t not in have)
     got = ort_run(model, data, names)
     n = len(next(iter(data.values())))
     results = {}

@@ -1,7 +1,7 @@
 """Golden firmware outputs: what each test model's host firmware prints, hashed and sampled.
 
 For every test model (fixed seeds) the build is compiled for the host, made, and run; the
-int8 outputs of the firmware (not of the reference) are hashed per output tensor, with a
+int8 (or int16) outputs of the firmware (not of the reference) are hashed per output tensor, with a
 readable sample of the first vectors (first 32 values of each, space separated). tests/test_codegen_golden.py recomputes and compares
 byte for byte; `python tests/golden/update.py` rewrites them and prints what changed.
 """
@@ -66,7 +66,8 @@ def compute(name: str, work: Path) -> dict:
     outputs = {}
     for k, tname in enumerate(program.outputs):
         data = b"".join(run.outputs[v][k] for v in sorted(run.outputs))
-        arr = np.frombuffer(data, dtype=np.int8).reshape((len(run.outputs),) + program.tensors[tname].shape[1:])
+        dtype = np.dtype(program.tensors[tname].dtype).newbyteorder("<")  # int16 outputs: little endian
+        arr = np.frombuffer(data, dtype=dtype).reshape((len(run.outputs),) + program.tensors[tname].shape[1:])
         outputs[tname] = {"shape": list(arr.shape), "sha256": hashlib.sha256(data).hexdigest(),
                           "sample": [" ".join(str(v) for v in row) for row in
                                      arr[:SAMPLE_VECTORS].reshape(SAMPLE_VECTORS, -1)[:, :32].tolist()]}

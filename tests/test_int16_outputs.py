@@ -1,0 +1,186 @@
+"""int16 graph outputs (quantize --output-bits 16): per producer kind (fc, conv, add, sub,
+mul, concat of int16 and int8 inputs, reshape) a small torch model through quantize ->
+onnxruntime (com.microsoft int16 Q/DQ) -> lower -> reference interpreter -> compile ->
+verify on the host, byte-exact; outputs whose producer has no int16 kernel stay int8 and the
+report says why; check puts int16 steps on the CPU."""
+
+from __future__ import annotations
+
+import numpy as np
+import onnx
+import pytest
+
+from edgevio import fileio
+from edgevio.check import WIDE_REASON, check
+from edgevio.codegen import targets
+from edgevio.commands.compile import compile_model
+from edgevio.infer import run_onnxruntime
+from edgevio.lower.from_qdq import lower_qdq
+from edgevio.quant.quantize import format_report, quantize
+from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
+from edgevio.verify import verify_build
+from helpers import agreement, requantize_float
+
+torch = pytest.importorskip("torch")
+nn = torch.nn
+
+
+class Fc(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = nn.Linear(6, 12), nn.Linear(12, 5)
+
+    def forward(self, x):
+        return self.b(torch.relu(self.a(x)))
+
+
+class Conv(nn.Module):  # 1-D conv output, and its flatten (reshape) as a second output
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = nn.Conv1d(6, 8, 3, padding=1), nn.Conv1d(8, 3, 3, stride=2, padding=1)
+        self.c = nn.Conv1d(8, 2, 1)
+
+    def forward(self, x):
+        h = torch.relu(self.a(x))
+        return self.b(h), torch.flatten(self.c(h), 1)
+
+
+class AddSubMul(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a, self.b, self.c = nn.Linear(6, 4), nn.Linear(6, 4), nn.Linear(6, 4)
+
+    def forward(self, x):
+        return self.a(x) + self.b(x), self.a(x) - 3.0 * self.c(x), self.b(x) * self.c(x)
+
+
+class Head(nn.Module):  # the demo's pose head: Concat(fc, add, and an int8-only sigmoid)
+    def __init__(self):
+        super().__init__()
+        self.pos, self.r, self.s = nn.Linear(6, 3), nn.Linear(6, 4), nn.Linear(6, 2)
+
+    def forward(self, x):
+        return torch.cat([self.pos(x), self.r(x) + x[:, :4] * 0.1, torch.sigmoid(self.s(x))], dim=1)
+
+
+class Soft(nn.Module):
+    def __init__(self):
+        super().__init__()
+        self.a = nn.Linear(6, 5)
+
+    def forward(self, x):
+        return torch.softmax(self.a(x), dim=1)
+
+
+MODELS = {"fc": (Fc, (6,)), "conv": (Conv, (6, 16)), "add_sub_mul": (AddSubMul, (6,)), "head": (Head, (6,)),
+          "softmax": (Soft, (6,))}
+
+
+def _export(name, root):
+    cls, shape = MODELS[name]
+    torch.manual_seed(len(name))
+    model = cls().eval()
+    n_out = len(model(torch.zeros((1,) + shape))) if isinstance(model(torch.zeros((1,) + shape)), tuple) else 1
+    fp = root / f"{name}.onnx"
+    torch.onnx.export(model, (torch.zeros((1,) + shape),), str(fp), input_names=["x"],
+                      output_names=[f"y{i}" for i in range(n_out)], opset_version=17, dynamo=False)
+    rng = np.random.default_rng(0)
+    calib = root / f"{name}.calib.npz"
+    fileio.write_npz(calib, {"x": rng.standard_normal((200,) + shape).astype(np.float32)})
+    return fp, calib, shape
+
+
+@pytest.fixture(scope="module")
+def quantized(tmp_path_factory):
+    root = tmp_path_factory.mktemp("int16")
+    out = {}
+    for name in MODELS:
+        fp, calib, shape = _export(name, root)
+        reps = {bits: quantize(fp, calib, root / f"{name}.{bits}.q.onnx", output_bits=bits) for bits in (8, 16)}
+        out[name] = (root, fp, shape, reps)
+    return out
+
+
+WIDE_STEP = {"fc": {"fc"}, "conv": {"conv", "reshape"}, "add_sub_mul": {"add", "sub", "mul"}, "head": {"concat", "fc", "add"}}
+
+
+@pytest.mark.parametrize("name", sorted(WIDE_STEP))
+def test_outputs_int16_and_ort_agrees_with_the_integer_reference(quantized, name):
+    root, fp, shape, reps = quantized[name]
+    rep = reps[16]
+    assert rep["output_bits"] == 16 and sorted(rep["int16_outputs"]) == sorted(rep["output_sqnr_db"])
+    assert "(int16)" in format_report(rep)
+    q = root / f"{name}.16.q.onnx"
+    model = onnx.load(str(q))
+    onnx.checker.check_model(model)
+    wide_q = [n for n in model.graph.node if n.op_type == "QuantizeLinear" and n.domain == "com.microsoft"]
+    assert wide_q and all(o.domain != "com.microsoft" or o.version == 1 for o in model.opset_import)
+    prog = lower_qdq(q)
+    assert all(prog.tensors[o].dtype == "int16" and prog.tensors[o].zero_point == 0 for o in prog.outputs)
+    writers = {s.op for s in prog.steps if prog.tensors[s.outputs[0]].dtype == "int16"}
+    assert writers == WIDE_STEP[name]
+    # inputs of int16 writers stay int8, except concat's and reshape's
+    for s in prog.steps:
+        if s.op not in ("concat", "reshape"):
+            assert all(prog.tensors[i].dtype == "int8" for i in s.inputs)
+    held = {"x": np.random.default_rng(5).standard_normal((80,) + shape).astype(np.float32)}
+    ref = run_program(prog, quantize_inputs(prog, held))
+    ort_out = run_onnxruntime(q, held)
+    for fname, qname in prog.float_outputs.items():
+        assert ref[qname].dtype == np.int16
+        worst, same = agreement(ref[qname], requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape))
+        assert worst <= 1 and same >= 0.98, f"{fname}: max diff {worst} LSB, {same:.2%} identical"
+    # and the int16 output is the finer one: SQNR against float above the int8 build's
+    assert min(rep["output_sqnr_db"].values()) > min(reps[8]["output_sqnr_db"].values())
+    deq = dequantize_outputs(prog, ref)
+    assert all(v.dtype == np.float32 for v in deq.values())
+
+
+def test_output_with_no_int16_kernel_stays_int8_and_says_why(quantized):
+    root, _, _, reps = quantized["softmax"]
+    rep = reps[16]
+    assert rep["int16_outputs"] == [] and "y0" in rep["int8_outputs"]
+    assert "Softmax" in rep["int8_outputs"]["y0"]
+    assert "output y0 stays int8 with --output-bits 16: its producer" in format_report(rep)
+    prog = lower_qdq(root / "softmax.16.q.onnx")
+    assert all(t.dtype == "int8" for t in prog.tensors.values() if t.kind != "const")
+
+
+def test_output_bits_8_is_all_int8_and_bad_bits_refused(quantized, tmp_path):
+    root, fp, _, reps = quantized["head"]
+    assert reps[8]["int16_outputs"] == []
+    prog = lower_qdq(root / "head.8.q.onnx")
+    assert {t.dtype for t in prog.tensors.values() if t.kind != "const"} == {"int8"}
+    with pytest.raises(Exception, match="output bits 12 is not one of 8, 16"):
+        quantize(fp, root / "head.calib.npz", tmp_path / "x.onnx", output_bits=12)
+
+
+def test_check_puts_int16_steps_on_the_cpu_and_counts_two_bytes(quantized):
+    root, _, _, _ = quantized["head"]
+    prog = lower_qdq(root / "head.16.q.onnx", partial=True)
+    rep = check(prog, targets.load("stm32n6-npu"))
+    wide = [s for s, st in zip(rep["steps"], prog.steps) if prog.tensors[st.outputs[0]].dtype == "int16"]
+    assert wide and all(s["unit"] == "cpu" and s["reasons"] == [WIDE_REASON] for s in wide)
+    assert rep["summary"]["int16_outputs"] == prog.outputs
+    assert rep["memory"]["io_bytes"] == 6 + 2 * 9  # int8 input (6), int16 output (9 values)
+
+
+@pytest.mark.parametrize("name", sorted(WIDE_STEP))
+def test_compile_verify_host_bit_exact(quantized, tmp_path, name):
+    root = quantized[name][0]
+    build = compile_model(root / f"{name}.16.q.onnx", "cortex-m55", tmp_path / "b", n_vectors=100, seed=1)["out"]
+    r = verify_build(build, sim="host")
+    prog = lower_qdq(root / f"{name}.16.q.onnx")
+    assert r["bytes_compared"] == 100 * sum(prog.tensors[o].nbytes for o in prog.outputs)
+    assert r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+@pytest.mark.slow
+@pytest.mark.arm
+@pytest.mark.qemu
+def test_qemu_m55_bit_exact_every_producer(quantized, tmp_path):
+    for name in sorted(WIDE_STEP):
+        root = quantized[name][0]
+        build = compile_model(root / f"{name}.16.q.onnx", "cortex-m55", tmp_path / name, n_vectors=100, seed=1)["out"]
+        r = verify_build(build, sim="qemu")
+        assert r["vectors"] == 100 and r["bytes_differing"] == 0, (name, r["first_mismatch"])
