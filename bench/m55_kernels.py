@@ -54,7 +54,7 @@ def macs(spec, in_shape) -> int:
 
 def quantized_model(name: str, work: Path) -> Path:
     """Shape `name`'s layer (fixed seed) exported, calibrated on 32 standard normal inputs and
-    quantized with edgevio quantize (minmax); returns the .q.onnx path (the cmsis bench uses it too)."""
+    quantized with edgevio quantize (minmax, int8 output); returns the .q.onnx path (the cmsis bench uses it too)."""
     import torch
 
     from edgevio import fileio
@@ -68,7 +68,7 @@ def quantized_model(name: str, work: Path) -> Path:
                       opset_version=17, dynamo=False)
     rng = np.random.default_rng(0)
     fileio.write_npz(calib, {"x": rng.standard_normal((32,) + in_shape).astype(np.float32)})
-    quantize(fp, calib, q, method="minmax", sqnr=False)
+    quantize(fp, calib, q, method="minmax", sqnr=False, output_bits=8)  # the int8 layer kernels are measured
     return q
 
 

@@ -54,7 +54,7 @@ def quantized(name: str, work: Path) -> Path:
         inputs = dict(net.input_spec)
     rng = np.random.default_rng(0)
     fileio.write_npz(c, {k: rng.standard_normal((4, *s[1:])).astype(np.float32) for k, s in inputs.items()})
-    quantize(f, c, q, sqnr=False)
+    quantize(f, c, q, sqnr=False, output_bits=8)  # int8 throughout, as the models ST's figures are of
     return q
 
 

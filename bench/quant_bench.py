@@ -173,6 +173,26 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
+def output_caps(float_path, calib, held) -> dict[str, float]:
+    """Held-out SQNR (dB) of the float model with only its output tensor quantized, from the
+    calibration set's min/max: int8 (asymmetric) and int16 (symmetric), the ceiling each output
+    width puts on the whole model's SQNR."""
+    from edgevio.infer import run_onnxruntime
+    from edgevio.quant.qdq import qparams16_from_range, qparams_from_range
+
+    cal, ref = run_onnxruntime(float_path, calib), run_onnxruntime(float_path, held)
+    k = next(iter(ref))
+    lo, hi = float(cal[k].min()), float(cal[k].max())
+    r = ref[k].astype(np.float64)
+    out = {}
+    for bits, qp, (qmin, qmax) in ((8, qparams_from_range(lo, hi), (-128, 127)),
+                                   (16, qparams16_from_range(lo, hi), (-32768, 32767))):
+        q = np.clip(np.rint(r / qp.scale) + qp.zero_point, qmin, qmax)
+        d = (q - qp.zero_point) * qp.scale - r
+        out[f"cap_db_int{bits}"] = round(float(10 * np.log10((r ** 2).sum() / max((d ** 2).sum(), 1e-30))), 2)
+    return out
+
+
 def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
     """Issue 13: per model, held-out output SQNR and quantize seconds of edgevio's variants
     and of quantize_static MinMax / Entropy, all from the same calibration set."""
@@ -189,7 +209,8 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
             cpath = tmp / f"{name}.calib.npz"
             fileio.write_npz(cpath, calib)
             held = _data(inp, shape, n_held, 1)
-            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
+            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held,
+                   **output_caps(fpath, calib, held)}
             for label, opts in VARIANTS.items():
                 out = tmp / f"{name}.{label}.q.onnx"
                 t0 = time.perf_counter()
@@ -211,19 +232,21 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
 
 def format_methods(rows: list[dict]) -> str:
     out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
-           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose |",
-           "|---|---|---|---|---|---|---|---|---|"]
+           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose | output alone int8 / int16 |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = max(r["ort_sqnr_db_minmax"], r["ort_sqnr_db_entropy"])
         chosen = r.get("chosen_default") or {}
         picks = ", ".join(k.replace("_", " ") for k, v in chosen.items() if v) or "neither"
         cells = [f"{r[f'sqnr_db_{v}']} dB ({r[f'seconds_{v}']} s)" for v in VARIANTS]
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
-        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} |")
+        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
+                   f"| {r['cap_db_int8']} / {r['cap_db_int16']} dB |")
     n = rows[0] if rows else {}
     out.append("")
     out.append(f"held-out output SQNR against float ({n.get('heldout_samples')} samples N(0,1), "
-               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets")
+               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets; "
+               "output alone: the float model with only its output tensor quantized (calibration min/max)")
     return "\n".join(out)
 
 
