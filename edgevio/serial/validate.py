@@ -72,9 +72,11 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
         float_onnx = load_float_model(float_model, program)  # before the device is opened
     n = int(next(iter(inputs.values())).shape[0])
     in_sizes = [program.tensors[k].size for k in program.inputs]
-    out_sizes = [program.tensors[k].size for k in program.outputs]
+    out_sizes = [program.tensors[k].nbytes for k in program.outputs]  # an int16 output: 2 bytes a value
     ins = [np.ascontiguousarray(inputs[k], dtype=np.int8).reshape(n, -1) for k in program.inputs]
-    want = [np.ascontiguousarray(expected[k], dtype=np.int8).reshape(n, -1) for k in program.outputs]
+    # outputs compared byte by byte (an int16 one as its little-endian bytes)
+    want = [np.ascontiguousarray(expected[k], dtype=expected[k].dtype.newbyteorder("<")).reshape(n, -1).view(np.int8)
+            for k in program.outputs]
     with _device(build_dir, port, sim, baud, timeout) as (ser, name):
         link = Link(ser, name, timeout)
         info = link.info()
@@ -107,7 +109,8 @@ def validate_build(build_dir: str | Path, port: str | None = None, sim: str | No
     if float_model is not None:
         from edgevio.accuracy import against_float
 
-        fw = {k: r.reshape(np.shape(expected[k])) for k, r in zip(program.outputs, received)}
+        fw = {k: r.view(expected[k].dtype.newbyteorder("<")).reshape(np.shape(expected[k]))
+              for k, r in zip(program.outputs, received)}
         against = against_float(program, float_model, fw, inputs, inputs_path, float_onnx)
     per = float(np.mean(ticks)) if ticks else 0.0
     timing: dict[str, Any] = {"ticks_per_inference": per, "tick_hz": info.tick_hz}
