@@ -27,6 +27,7 @@ from edgevio import fileio
 VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
+    "default_out8": {"bias_correction": "auto", "output_bits": 8},  # the others: int16 outputs (default)
     "default+adaround": {"adaround_iters": 200},
 }
 HELD_OUT_SEED = 1000  # edgevio.demo's
@@ -141,7 +142,7 @@ def main(argv: list[str]) -> int:
           f"one scale per component {fl['scale_per_component']}")
     print(f"held-out sequence 0, unaligned: float ATE {r['float']['ate_m']} m ARE {r['float']['are_deg']} deg")
     for v, rec in r["variants"].items():
-        print(f"  int8 {v:18s} ATE {rec['ate_m']} m ARE {rec['are_deg']} deg  (output scale {rec['output_scale']:.3g}, "
+        print(f"  quantized {v:18s} ATE {rec['ate_m']} m ARE {rec['are_deg']} deg  (output scale {rec['output_scale']:.3g}, "
               f"open-loop SQNR per component dB {rec['open_loop_component_sqnr_db']}, chose {rec['chosen']})")
     return 0
 
