@@ -72,8 +72,18 @@ class Soft(nn.Module):
         return torch.softmax(self.a(x), dim=1)
 
 
+class Shared(nn.Module):  # y0 is an output and the input of y1's layer
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = nn.Linear(6, 4), nn.Linear(4, 3)
+
+    def forward(self, x):
+        y0 = self.a(x)
+        return y0, self.b(y0)
+
+
 MODELS = {"fc": (Fc, (6,)), "conv": (Conv, (6, 16)), "add_sub_mul": (AddSubMul, (6,)), "head": (Head, (6,)),
-          "softmax": (Soft, (6,))}
+          "softmax": (Soft, (6,)), "shared": (Shared, (6,))}
 
 
 def _export(name, root):
@@ -144,6 +154,14 @@ def test_output_with_no_int16_kernel_stays_int8_and_says_why(quantized):
     assert "output y0 stays int8 with --output-bits 16: its producer" in format_report(rep)
     prog = lower_qdq(root / "softmax.16.q.onnx")
     assert all(t.dtype == "int8" for t in prog.tensors.values() if t.kind != "const")
+
+
+def test_output_read_inside_the_graph_stays_int8(quantized):
+    root, _, _, reps = quantized["shared"]
+    rep = reps[16]
+    assert rep["int16_outputs"] == ["y1"] and rep["int8_outputs"] == {"y0": "it is also read inside the graph"}
+    prog = lower_qdq(root / "shared.16.q.onnx")
+    assert [prog.tensors[prog.float_outputs[k]].dtype for k in ("y0", "y1")] == ["int8", "int16"]
 
 
 def test_output_bits_8_is_all_int8_and_bad_bits_refused(quantized, tmp_path):

@@ -121,7 +121,7 @@ def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dic
 
     kept: dict[str, str] = {}
     for o in model.graph.output:
-        why = widen(o.name)
+        why = "it is also read inside the graph" if consumers.get(o.name) else widen(o.name)
         if why is not None:
             kept[o.name] = why
     order = [o for n in model.graph.node for o in n.output if o in wide]
