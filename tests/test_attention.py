@@ -42,9 +42,14 @@ def _through(name, tmp_path, target="host", sim="host", vectors=12):
 
 @pytest.mark.parametrize("name", ab.BLOCKS)
 def test_block_lowers_and_runs_bit_exact_on_the_host(name, tmp_path):
+    from edgevio.check import WIDE_REASON
+
     chk, v = _through(name, tmp_path)
-    assert chk["summary"]["unlowered_steps"] == 0 and chk["summary"]["npu_mac_share"] == 1.0
-    on_cpu = [s["op"] for s in chk["steps"] if s["unit"] == "cpu"]
+    # every MAC on the NPU but those of the int16 output head (quantize --output-bits 16),
+    # which is the CPU's by definition
+    assert chk["summary"]["unlowered_steps"] == 0
+    assert all(s["unit"] == "npu" for s in chk["steps"] if s["macs"] and s["reasons"] != [WIDE_REASON])
+    on_cpu = [s["op"] for s in chk["steps"] if s["unit"] == "cpu" and s["reasons"] != [WIDE_REASON]]
     # ST runs these in software; the q, k, v slices became projections (slice-to-projection),
     # and the one slice left is the ViT head's read of its class token
     assert set(on_cpu) <= {"softmax", "layernorm", "lut", "slice"}, on_cpu

@@ -46,7 +46,7 @@ def _table_rows(out: str, header: str) -> list[str]:
     if not any(ln.startswith(header) for ln in lines):
         return []
     start = next(i for i, ln in enumerate(lines) if ln.startswith(header)) + 1
-    return [ln for ln in lines[start:] if ln and not ln.startswith(("(", "output ", "estimated", "weights", "  ", "left in"))]
+    return [ln for ln in lines[start:] if ln and not ln.startswith(("(", "output ", "estimated", "weights", "  ", "left in", "int16 outputs"))]
 
 
 def test_top_and_quiet_shorten_the_tables(dynamic):
@@ -62,7 +62,7 @@ def test_top_and_quiet_shorten_the_tables(dynamic):
     kept = [ln.split()[0] for ln in _table_rows(top3, "layer ")]
     assert sorted(sqnr.values())[:3] == sorted(sqnr[k] for k in kept)  # the three of lowest SQNR
     assert f"({len(rows) - 3} of {len(rows)} layers not shown; these are the 3 of lowest SQNR)" in top3
-    assert "output y: SQNR" in quiet
+    assert "output y (int16): SQNR" in quiet  # int16 graph outputs by default
     code, full = run_cli("check", d / "q.onnx")
     code2, top2 = run_cli("check", d / "q.onnx", "--top", "2")
     codeq, quiet = run_cli("check", d / "q.onnx", "--quiet")

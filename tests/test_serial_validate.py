@@ -70,7 +70,7 @@ class FakeHarness(threading.Thread):
     def run(self):
         prog = self.program
         in_sizes = [prog.tensors[k].size for k in prog.inputs]
-        out_sizes = [prog.tensors[k].size for k in prog.outputs]
+        out_sizes = [prog.tensors[k].nbytes for k in prog.outputs]  # bytes, as the harness reports them
         try:
             while not self.stop.is_set():
                 prev = b""
