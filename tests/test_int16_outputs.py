@@ -202,3 +202,51 @@ def test_qemu_m55_bit_exact_every_producer(quantized, tmp_path):
         build = compile_model(root / f"{name}.16.q.onnx", "cortex-m55", tmp_path / name, n_vectors=100, seed=1)["out"]
         r = verify_build(build, sim="qemu")
         assert r["vectors"] == 100 and r["bytes_differing"] == 0, (name, r["first_mismatch"])
+
+
+def _widened(seed: int, rounding: str):
+    """testmodels.random_program with every conv/fc/add/sub/mul output made int16: zero
+    point 0, int16 clamp, and a 256x finer scale (requantization shift + 8), so the random
+    geometry (strides, pads, dilations, groups, broadcasts) runs through ev_wide.c."""
+    from edgevio.codegen import testmodels as programs
+
+    p = programs.random_program(seed, rounding)
+    widened = 0
+    for s in p.steps:
+        t = p.tensors[s.outputs[0]]
+        if s.op not in ("conv", "fc", "add", "sub", "mul") or t.kind != "output":
+            continue
+        t.dtype, t.zero_point, t.scale = "int16", 0, t.scale / 256
+        s.params.update(y_zp=0, act_min=-32768, act_max=32767)
+        if s.op in ("conv", "fc"):
+            key = s.consts["shift"]
+            p.consts[key] = np.minimum(p.consts[key] + 8, 30).astype(np.int32)
+        else:
+            s.params["y_shift"] = min(int(s.params["y_shift"]) + 8, 30)
+        widened += 1
+    return p, widened
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_random_geometry_int16_outputs_bit_exact(tmp_path, seed):
+    p, widened = _widened(seed, "single" if seed % 2 else "double")
+    assert widened >= 2
+    (tmp_path / "prog").mkdir()
+    p.save(tmp_path / "prog")
+    compile_model(tmp_path / "prog", "host", tmp_path / "b", n_vectors=100, seed=seed)
+    r = verify_build(tmp_path / "b", sanitize=True)
+    assert r["bytes_differing"] == 0, r["first_mismatch"]
+    assert r["bytes_compared"] == 100 * sum(p.tensors[o].nbytes for o in p.outputs)
+
+
+@pytest.mark.slow
+@pytest.mark.arm
+@pytest.mark.qemu
+@pytest.mark.parametrize("seed", [0, 1])
+def test_random_geometry_int16_outputs_bit_exact_m55(tmp_path, seed):
+    p, _ = _widened(seed, "single" if seed % 2 else "double")
+    (tmp_path / "prog").mkdir()
+    p.save(tmp_path / "prog")
+    compile_model(tmp_path / "prog", "cortex-m55", tmp_path / "b", n_vectors=100, seed=seed)
+    r = verify_build(tmp_path / "b", sim="qemu")
+    assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
