@@ -48,7 +48,8 @@ def test_csa_command_distills_and_compares(tmp_path):
     report = json.loads((tmp_path / "r.json").read_text())
     cmp = report["comparison"]
     assert cmp["before"]["model"] == "seed000_softmax_mcu" and cmp["after"]["model"] == "seed000_csa_mcu"
-    assert cmp["after"]["npu_mac_share"] == 1.0 and cmp["after"]["unlowered_steps"] == 0
+    # every MAC on the NPU but the int16 output head's (quantize --output-bits 16: the CPU's)
+    assert cmp["after"]["npu_mac_share"] > 0.999 and cmp["after"]["unlowered_steps"] == 0
     t, s = load_checkpoint(teacher)["state_dict"], load_checkpoint(out)["state_dict"]
     assert "blocks.0.attention.score.weight" in s and "blocks.0.attention.key.weight" in t  # CSA replaced softmax
     # two small steps from the teacher's weights: close to them, not equal
