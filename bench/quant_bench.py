@@ -9,8 +9,9 @@ measured in the same run on the same work:
   best of >= 7 runs and ~0.2 s; onnxruntime with its default threads, and with one);
 - issue 13: held-out output SQNR of edgevio's methods (plain MinMax, the default;
   --bias-correction auto, which uses bias correction when it raises SQNR on held-back
-  calibration samples; that with AdaRound) against quantize_static MinMax and Entropy on the same calibration set,
-  with each one's quantize time.
+  calibration samples; that with --output-bits 8 instead of the default int16 graph outputs;
+  that with AdaRound) against quantize_static MinMax and Entropy on the same calibration set,
+  with each one's quantize time. `--models a,b` limits the models.
 """
 
 from __future__ import annotations
@@ -34,6 +35,7 @@ ADAROUND_ITERS = 200
 VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
+    "default_out8": {"bias_correction": "auto", "output_bits": 8},
     "default+adaround": {"adaround_iters": ADAROUND_ITERS},
 }
 
@@ -176,6 +178,26 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
+def output_caps(float_path, calib, held) -> dict[str, float]:
+    """Held-out SQNR (dB) of the float model with only its output tensor quantized, from the
+    calibration set's min/max: int8 (asymmetric) and int16 (symmetric), the ceiling each output
+    width puts on the whole model's SQNR."""
+    from edgevio.infer import run_onnxruntime
+    from edgevio.quant.qdq import qparams16_from_range, qparams_from_range
+
+    cal, ref = run_onnxruntime(float_path, calib), run_onnxruntime(float_path, held)
+    k = next(iter(ref))
+    lo, hi = float(cal[k].min()), float(cal[k].max())
+    r = ref[k].astype(np.float64)
+    out = {}
+    for bits, qp, (qmin, qmax) in ((8, qparams_from_range(lo, hi), (-128, 127)),
+                                   (16, qparams16_from_range(lo, hi), (-32768, 32767))):
+        q = np.clip(np.rint(r / qp.scale) + qp.zero_point, qmin, qmax)
+        d = (q - qp.zero_point) * qp.scale - r
+        out[f"cap_db_int{bits}"] = round(float(10 * np.log10((r ** 2).sum() / max((d ** 2).sum(), 1e-30))), 2)
+    return out
+
+
 def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
     """Issue 13: per model, held-out output SQNR and quantize seconds of edgevio's variants
     and of quantize_static MinMax / Entropy, all from the same calibration set."""
@@ -192,7 +214,8 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
             cpath = tmp / f"{name}.calib.npz"
             fileio.write_npz(cpath, calib)
             held = _data(inp, shape, n_held, 1)
-            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
+            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held,
+                   **output_caps(fpath, calib, held)}
             for label, opts in VARIANTS.items():
                 out = tmp / f"{name}.{label}.q.onnx"
                 t0 = time.perf_counter()
@@ -213,20 +236,22 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
 
 
 def format_methods(rows: list[dict]) -> str:
-    out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that + AdaRound | ORT MinMax | ORT Entropy "
-           "| bias-correction auto - best ORT | it chose |",
-           "|---|---|---|---|---|---|---|---|"]
+    out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
+           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose | output alone int8 / int16 |",
+           "|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = max(r["ort_sqnr_db_minmax"], r["ort_sqnr_db_entropy"])
         chosen = r.get("chosen_default") or {}
         picks = ", ".join(k.replace("_", " ") for k, v in chosen.items() if v) or "neither"
         cells = [f"{r[f'sqnr_db_{v}']} dB ({r[f'seconds_{v}']} s)" for v in VARIANTS]
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
-        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} |")
+        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
+                   f"| {r['cap_db_int8']} / {r['cap_db_int16']} dB |")
     n = rows[0] if rows else {}
     out.append("")
     out.append(f"held-out output SQNR against float ({n.get('heldout_samples')} samples N(0,1), "
-               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets")
+               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets; "
+               "output alone: the float model with only its output tensor quantized (calibration min/max)")
     return "\n".join(out)
 
 
@@ -289,7 +314,8 @@ def format_rows(rows: list[dict]) -> str:
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
     if "--methods" in sys.argv:
-        print(format_methods(run_methods(quick)))
+        picked = sys.argv[sys.argv.index("--models") + 1].split(",") if "--models" in sys.argv else METHOD_MODELS
+        print(format_methods(run_methods(quick, tuple(picked))))
     else:
         print(format_rows(run(quick)))
         print()
