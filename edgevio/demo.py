@@ -149,19 +149,14 @@ def main(argv: list[str]) -> int:
     # Auto-regressive rollouts on the held-out trajectories: float (onnxruntime on the float
     # model), int8 (the integer reference: what the firmware computes), IMU dead reckoning.
     t0 = time.perf_counter()
-    from edgevio.lower.from_qdq import lower_qdq
-    from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
+    from edgevio.infer import reference_predictor
     from edgevio.train.evaluate import dead_reckoning, rollout_with
 
-    prog = lower_qdq(build / "model.q.onnx")
-    out_name = next(iter(prog.float_outputs))
-
-    def int8_raw(x):
-        return dequantize_outputs(prog, run_program(prog, quantize_inputs(prog, {input_name: x})))[out_name]
-
+    int8_raw = reference_predictor(build / "model.q.onnx")
     import onnxruntime
 
     float_session = onnxruntime.InferenceSession(str(build / "model.onnx"), providers=["CPUExecutionProvider"])
+    out_name = float_session.get_outputs()[0].name
 
     def float_raw(x):  # batch 1 graph: one window at a time, one session for the whole rollout
         return np.concatenate([float_session.run([out_name], {input_name: w[None]})[0] for w in x])

@@ -22,6 +22,26 @@ def run_reference(model_path, inputs: dict[str, np.ndarray], rounding: str | Non
     return dequantize_outputs(prog, q)
 
 
+def reference_predictor(model_path, rounding: str | None = None):
+    """`predict(x) -> y` of a one-input QDQ model on the integer reference: float samples-first
+    x in, the model's (first) float output out, as run_reference computes it. The model is
+    lowered once and its Session kept, so a rollout calling it window after window does not
+    redo (or re-check) that per call."""
+    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.refint.interpreter import Session, dequantize_outputs, quantize_inputs
+
+    prog = lower_qdq(model_path, rounding or DEFAULT_ROUNDING)
+    if len(prog.float_inputs) != 1:
+        raise UserError(f"model {model_path} has {len(prog.float_inputs)} inputs; the predictor takes one-input models.")
+    input_name, output_name = next(iter(prog.float_inputs)), next(iter(prog.float_outputs))
+    session = Session(prog)
+
+    def predict(x: np.ndarray) -> np.ndarray:
+        return dequantize_outputs(prog, session.run(quantize_inputs(prog, {input_name: x})))[output_name]
+
+    return predict
+
+
 def run_onnxruntime(model_path, inputs: dict[str, np.ndarray], batch: int = 256) -> dict[str, np.ndarray]:
     """onnxruntime on the QDQ model (basic optimizations: QDQ semantics, no int8 kernel fusion)."""
     from edgevio.onnxutil import load_model

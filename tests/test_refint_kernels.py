@@ -185,6 +185,10 @@ MORE_CONV_CASES = [
     dict(c=4, co=4, hw=(6, 5), k=(3, 2), strides=[1, 1], pads=[2, 0, 1, 1], dil=[2, 1], g=2),
     dict(c=3, co=5, hw=(3, 4), k=(1, 1), strides=[1, 1], pads=[1, 0, 0, 1], dil=[1, 1], g=1),  # padded 1x1
     dict(c=4, co=3, hw=(7, 6), k=(3, 3), strides=[2, 3], pads=[1, 1, 0, 0], dil=[1, 1], g=1),
+    # the window is the whole padded plane (one output position): depthwise, dense, grouped
+    dict(c=4, co=4, hw=(1, 50), k=(1, 50), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=4),
+    dict(c=3, co=5, hw=(2, 3), k=(3, 4), strides=[2, 1], pads=[1, 0, 0, 1], dil=[1, 1], g=1),
+    dict(c=2, co=4, hw=(1, 7), k=(1, 7), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=2),
     # 128 * sum|w| >= 2^24: too large for float32 columns, the float64 product must take over
     dict(c=132, co=2, hw=(1, 3), k=(1, 8), strides=[1, 1], pads=[0, 3, 0, 4], dil=[1, 1], g=1, wmax=True),
 ]
@@ -462,3 +466,39 @@ def test_fused_double_rounding_on_both_rounding_steps_ties(shift, y_zp):
     got = req(np.repeat(acc[:, None], m.size, axis=1).astype(np.float64))
     want = np.clip(mbqm(acc[:, None], m.astype(np.int64), sh.astype(np.int64), "double") + y_zp, -128, 127)
     assert np.array_equal(got.astype(np.int64), want)
+
+
+@pytest.mark.parametrize("hw, k", [((1, 50), (1, 50)), ((6, 6), (6, 6)), ((7, 9), (2, 4)), ((4, 6), (1, 3))])
+def test_maxpool_tiles_equal_taps(hw, k):
+    """Non-overlapping windows take the one-reduction path; maxpool_taps is the definition
+    (here including rows and columns that fit no whole window, dropped by both)."""
+    x = np.random.default_rng(sum(hw)).integers(-128, 128, size=(3, 5) + hw, dtype=np.int8)
+    p = {"kernel": list(k), "strides": list(k), "pads": [0, 0, 0, 0], "dilations": [1, 1]}
+    got = K.maxpool(x, p)
+    assert got.dtype == np.int8 and np.array_equal(got, K.maxpool_taps(x, p))
+    ho, wo = hw[0] // k[0], hw[1] // k[1]
+    assert got[1, 2, ho - 1, wo - 1] == x[1, 2, (ho - 1) * k[0]:ho * k[0], (wo - 1) * k[1]:wo * k[1]].max()
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_elementwise_plans_equal_the_kernels(rounding):
+    """add_sub_plan / mul_plan (the table found once per step) give add_sub / mul's values,
+    on int8 operands (table) and on wider ones (direct), broadcasting either way."""
+    rng = np.random.default_rng(7)
+    a = rng.integers(-128, 128, size=(2, 6, 5), dtype=np.int8)
+    b = rng.integers(-128, 128, size=(2, 6, 1), dtype=np.int8)
+    ma, sa = quantize_multipliers(np.array([0.4]))
+    my, sy = quantize_multipliers(np.array([0.9 / 2 ** 20]))
+    pa = {"a_zp": 3, "b_zp": -5, "y_zp": 2, "left_shift": 20, "a_mult": int(ma[0]), "a_shift": int(sa[0]),
+          "b_mult": int(ma[0]), "b_shift": int(sa[0]), "y_mult": int(my[0]), "y_shift": int(sy[0]),
+          "act_min": -128, "act_max": 127}
+    pm = {"a_zp": 3, "b_zp": -5, "y_zp": 2, "left_shift": 0, "y_mult": int(ma[0]), "y_shift": int(sa[0]) - 7,
+          "act_min": -100, "act_max": 127}
+    for sub in (False, True):
+        run = K.add_sub_plan(pa, rounding, sub)
+        assert np.array_equal(run(a, b), K._add_sub_direct(a, b, pa, rounding, sub))
+        assert np.array_equal(run(b, a), K.add_sub(b, a, pa, rounding, sub))
+        assert np.array_equal(run(a.astype(np.int16), b), K._add_sub_direct(a, b, pa, rounding, sub))
+    run = K.mul_plan(pm, rounding)
+    assert np.array_equal(run(a, b), K._mul_direct(a, b, pm, rounding))
+    assert np.array_equal(run(a.astype(np.int32), b), K._mul_direct(a, b, pm, rounding))

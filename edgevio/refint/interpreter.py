@@ -89,9 +89,11 @@ def _step_kernel(prog: Program, step: Step):
         plan = K.fc_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], p, rounding)
         return lambda xs, n: K.fc_planned(xs[0], plan)
     if op in ("add", "sub"):
-        return lambda xs, n: K.add_sub(xs[0], xs[1], p, rounding, subtract=(op == "sub"))
+        add_sub = K.add_sub_plan(p, rounding, subtract=(op == "sub"))
+        return lambda xs, n: add_sub(xs[0], xs[1])
     if op == "mul":
-        return lambda xs, n: K.mul(xs[0], xs[1], p, rounding)
+        mul = K.mul_plan(p, rounding)
+        return lambda xs, n: mul(xs[0], xs[1])
     if op == "requantize":
         return lambda xs, n: K.requantize(xs[0], p["x_zp"], p["y_zp"], p["mult"], p["shift"], rounding, p["left_shift"])
     if op == "concat":

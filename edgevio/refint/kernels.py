@@ -450,6 +450,8 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     co = weight_shape[0]
     g = p["groups"]
     xp = _pad4(x, p["pads"], p["x_zp"], tag="pad")
+    if tuple(weight_shape[2:]) == xp.shape[2:] and tuple(p["dilations"]) == (1, 1):
+        return _whole_plane(xp, plan, co, g)
     if weight_shape[1] == 1 and g == co and tuple(p["strides"]) == (1, 1):
         return _depthwise_stride1(xp, plan, weight_shape[2:], p["dilations"])
     cols, out_hw, pitch = _im2col(xp, weight_shape[2:], p["strides"], p["dilations"], plan.dtype)
@@ -457,6 +459,18 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     acc = _product(plan, cols.reshape(g, -1, n * length))
     y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), np.int8))
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
+
+
+def _whole_plane(xp: np.ndarray, plan: _Gemm, co: int, g: int) -> np.ndarray:
+    """A conv whose window is the whole padded plane (one output position, any stride): its
+    columns are the planes themselves, tap i*W + j being plane position (i, j), as in
+    _im2col; one product per group instead of a copy per tap."""
+    n, c, hp, wp = xp.shape
+    cols = _scratch("cols", (c, hp * wp, n), plan.dtype)
+    cols[...] = xp.reshape(n, c, hp * wp).transpose(1, 2, 0)
+    acc = _product(plan, cols.reshape(g, -1, n))
+    y = plan.requant(acc.reshape(co, n, 1), out=_scratch("y", (co, n, 1), np.int8))
+    return np.array(y.transpose(1, 0, 2)).reshape(n, co, 1, 1)
 
 
 def _depthwise_stride1(xp: np.ndarray, plan: _Gemm, kernel, dilations) -> np.ndarray:
@@ -712,10 +726,12 @@ def _lookup2(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return _lookup1(np.ascontiguousarray(table[:, _bits(b).item()]), a)
     if a.size == 1 and b.shape == shape:
         return _lookup1(table[_bits(a).item()], b)
-    idx = _scratch("idx", shape, np.intp)
-    np.left_shift(_bits(a), 8, out=idx, dtype=np.intp)
+    # the index bits(a) * 256 + bits(b) fits a uint16, which take() reads directly (mode
+    # "wrap" never wraps: the table has 65536 entries); an intp index costs a wider pass
+    idx = _scratch("idx16", shape, np.uint16)
+    np.left_shift(_bits(a), 8, out=idx, dtype=np.uint16)
     np.bitwise_or(idx, _bits(b), out=idx)
-    return np.take(table.reshape(-1), idx)
+    return table.reshape(-1).take(idx, None, np.empty(shape, table.dtype), "wrap")
 
 
 def _is_int8(*xs) -> bool:
@@ -736,6 +752,16 @@ def add_sub(a, b, p, rounding, subtract=False):
     return _lookup2(table, a, b)
 
 
+def add_sub_plan(p, rounding, subtract=False):
+    """`run(a, b)`: add_sub with these parameters, its table found once rather than per call."""
+    key = _scalars(p, _ADD_PARAMS)
+    if key is None:
+        return lambda a, b: _add_sub_direct(a, b, p, rounding, subtract)
+    table = _table(("add_sub", rounding, subtract) + key, lambda: _add_sub_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, subtract))
+    return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _add_sub_direct(a, b, p, rounding, subtract)
+
+
 def _add_sub_direct(a, b, p, rounding, subtract=False):
     ls = p["left_shift"]
     sa = _rq(a.astype(np.float64) - p["a_zp"], p["a_mult"], p["a_shift"], rounding, ls).astype(np.int64)
@@ -752,6 +778,16 @@ def mul(a, b, p, rounding):
     table = _table(("mul", rounding) + key, lambda: _mul_direct(
         _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
     return _lookup2(table, a, b)
+
+
+def mul_plan(p, rounding):
+    """`run(a, b)`: mul with these parameters, its table found once rather than per call."""
+    key = _scalars(p, _MUL_PARAMS)
+    if key is None:
+        return lambda a, b: _mul_direct(a, b, p, rounding)
+    table = _table(("mul", rounding) + key, lambda: _mul_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
+    return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _mul_direct(a, b, p, rounding)
 
 
 def _mul_direct(a, b, p, rounding):
@@ -846,6 +882,17 @@ def lut_runner(plan: LutPlan, biased_in: bool = False, biased_out: bool = False)
 
 
 def maxpool(x, p):
+    """Non-overlapping windows (stride = kernel, no padding, no dilation: a global pool
+    among them) as one reduction over a tiled view, else maxpool_taps; the same maxima."""
+    (kh, kw), n, c, h, w = p["kernel"], *x.shape
+    if not any(p["pads"]) and list(p["strides"]) == [kh, kw] and list(p["dilations"]) == [1, 1]:
+        ho, wo = h // kh, w // kw  # _out_size's floor with stride = kernel
+        return x[:, :, :ho * kh, :wo * kw].reshape(n, c, ho, kh, wo, kw).max(axis=(3, 5))
+    return maxpool_taps(x, p)
+
+
+def maxpool_taps(x, p):
+    """The maximum over kernel taps, tap by tap: the definition (any padding, stride, dilation)."""
     # padded taps hold -128, the int8 minimum, so they never win unless every tap is padding
     taps = _Taps(_pad4(x, p["pads"], -128), p["kernel"], p["strides"], p["dilations"])
     y = None

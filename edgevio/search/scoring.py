@@ -25,9 +25,8 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     import onnx
 
     from edgevio.export import export
-    from edgevio.lower.from_qdq import lower_qdq
+    from edgevio.infer import reference_predictor
     from edgevio.quant.quantize import quantize
-    from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
     from edgevio.zoo.postprocess import composer_from_metadata
 
     export(checkpoint, workdir / "model.onnx")
@@ -36,12 +35,7 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
     fileio.write_npz(workdir / "calib.npz", {"window": ((calib_windows - mean) / scale).astype(np.float32)})
     quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False)
-    prog = lower_qdq(workdir / "model.q.onnx")
-    out_name = next(iter(prog.float_outputs))
-
-    def predict_raw(x):
-        return dequantize_outputs(prog, run_program(prog, quantize_inputs(prog, {"window": x})))[out_name]
-
+    predict_raw = reference_predictor(workdir / "model.q.onnx")
     return predict_raw, composer_from_metadata(meta), mean, scale
 
 
