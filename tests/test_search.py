@@ -285,3 +285,29 @@ def test_unknown_optimizer_is_one_sentence(tmp_path):
 
     with pytest.raises(UserError, match="optimizer 'lion' is not one of adam, adamw, sgd"):
         train("seed000_csa_mcu", tmp_path / "a.pt", TrainConfig(**TINY_TRAIN, optimizer="lion"), progress=False)
+
+
+# ---- the int8 score ------------------------------------------------------------------------
+def test_batched_int8_rollout_equals_each_sequence_alone_byte_for_byte(tmp_path):
+    """The scoring rollout runs the held-out sequences side by side through the integer
+    reference (one batch row each; the feedback is sequential within a sequence only): its
+    poses are those of rolling each sequence out on its own, byte for byte, also once the
+    shorter sequence has ended and the batch shrinks."""
+    from edgevio.data.windows import seed000_dataset
+    from edgevio.demo import shipped_checkpoint
+    from edgevio.search.scoring import int8_model
+    from edgevio.train.evaluate import rollout_with
+
+    calib = seed000_dataset(1, 0, duration_s=4.0, T=50)["inputs"][:8]
+    predict, compose, mean, scale = int8_model(shipped_checkpoint(), tmp_path, calib)
+    held = seed000_dataset(3, 7, duration_s=4.0, T=50)
+    ids = held["sequence_ids"]
+    keep = np.ones(len(ids), bool)
+    keep[np.flatnonzero(ids == ids[0])[-5:]] = False  # the first sequence ends 5 windows early
+    x, ids = held["inputs"][keep], ids[keep]
+    together = rollout_with(predict, x, ids, mean, scale, compose)
+    for s in np.unique(ids):
+        ix = np.flatnonzero(ids == s)
+        alone = rollout_with(predict, x[ix], ids[ix], mean, scale, compose)
+        assert alone.tobytes() == together[ix].tobytes()
+    assert np.all(np.isfinite(together))
