@@ -311,3 +311,22 @@ def test_batched_int8_rollout_equals_each_sequence_alone_byte_for_byte(tmp_path)
         alone = rollout_with(predict, x[ix], ids[ix], mean, scale, compose)
         assert alone.tobytes() == together[ix].tobytes()
     assert np.all(np.isfinite(together))
+
+
+def test_data_dir_scoring_windows_are_trains_validation_split(tmp_path):
+    """With --data DIR the int8 score uses the validation windows `train` held out: val.npz,
+    else the last 10 % of train.npz (the task's own split, not a copy of it)."""
+    from edgevio import fileio
+    from edgevio.data.windows import seed000_dataset
+    from edgevio.demo import shipped_checkpoint
+    from edgevio.search.data import validation_arrays
+
+    d = seed000_dataset(1, 3, duration_s=4.0, T=50)
+    x, y = d["inputs"].astype(np.float32), d["targets"].astype(np.float32)
+    fileio.write_npz(tmp_path / "train.npz", {"window": x, "pose": y})
+    vx, vy = validation_arrays(tmp_path, shipped_checkpoint())
+    k = len(x) // 10
+    assert np.array_equal(vx, x[-k:]) and np.array_equal(vy, y[-k:])
+    fileio.write_npz(tmp_path / "val.npz", {"window": x[:5], "pose": y[:5]})
+    vx, vy = validation_arrays(tmp_path, shipped_checkpoint())
+    assert np.array_equal(vx, x[:5]) and np.array_equal(vy, y[:5])

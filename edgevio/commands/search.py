@@ -7,12 +7,13 @@ from pathlib import Path
 
 import click
 
+from edgevio.codegen.targets import DEFAULT_TARGET
 from edgevio.errors import UserError
 
 
 @click.command("search")
 @click.argument("space", required=False)
-@click.option("--target", default="stm32n6-npu", show_default=True, help="Target profile the pre-filter checks on.")
+@click.option("--target", default=DEFAULT_TARGET, show_default=True, help="Target profile the pre-filter checks on.")
 @click.option("--trials", type=click.IntRange(min=1), default=None,
               help="Finished trials (complete or pruned) the study should hold; a rerun runs what is missing.")
 @click.option("--storage", default=None, help="Optuna RDB URL (sqlite:///..., postgresql://...); default "
@@ -80,16 +81,17 @@ def command(space, target, trials, storage, study_name, jobs, timeout, data, hea
     url = studies.storage_url(storage, out)
     name = study_name or sp.name
     data = data if data == "synthetic" else str(Path(data).resolve())
-    if storage is not None:  # reachable, and the study fits this space, before anything is written
-        studies.open_study(name, studies.open_storage(url, heartbeat), sp, target, create=True, data=data)
-    out.mkdir(parents=True, exist_ok=True)
-    fileio.write_text(out / results_mod.MARKER, f"edgevio search results of study {name}\n")
     import optuna
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     warnings.filterwarnings("ignore", category=optuna.exceptions.ExperimentalWarning)
-    store = studies.open_storage(url, heartbeat)
-    study = studies.open_study(name, store, sp, target, create=True, data=data)
+    study = None
+    if storage is not None:  # reachable, and the study fits this space, before anything is written
+        study = studies.open_study(name, studies.open_storage(url, heartbeat), sp, target, create=True, data=data)
+    out.mkdir(parents=True, exist_ok=True)
+    fileio.write_text(out / results_mod.MARKER, f"edgevio search results of study {name}\n")
+    if study is None:  # the default SQLite file lives in RESULTS/, made just now
+        study = studies.open_study(name, studies.open_storage(url, heartbeat), sp, target, create=True, data=data)
     optuna.storages.fail_stale_trials(study)  # a worker killed earlier left its trial running
     done = studies.finished(study)
     quota = studies.quotas(max(0, trials - done), jobs)

@@ -51,11 +51,13 @@ def calibration_windows(data_dir: Path, n: int, seed: int) -> np.ndarray:
     return x[np.sort(pick)]
 
 
-def validation_arrays(data_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(windows, poses) of DIR's validation set (its val.npz, else the last 10 % as train does)."""
-    if (data_dir / "val.npz").is_file():
-        v = fileio.read_npz(data_dir / "val.npz", "validation data")
-        return v["window"], v["pose"]
-    t = fileio.read_npz(data_dir / "train.npz", "training data")
-    k = max(1, len(t["window"]) // 10)
-    return t["window"][-k:], t["pose"][-k:]
+def validation_arrays(data_dir: Path, checkpoint: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(windows, poses) of DIR's validation set as `train` split it for the checkpoint's
+    model (its task's load: val.npz, else the last 10 % of train.npz)."""
+    from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from edgevio.train.loop import TrainConfig
+    from edgevio.train.tasks import TASKS
+
+    ckpt = load_checkpoint(checkpoint)
+    split = TASKS[ckpt["task"]].load(str(data_dir), model_from_checkpoint(ckpt, checkpoint), TrainConfig(data=str(data_dir)))
+    return split.val_x, split.val_y

@@ -126,7 +126,7 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
     if heldout is not None:
         sc = score(workdir / "ckpt.pt", workdir, calib, heldout=heldout)
     else:
-        sc = score(workdir / "ckpt.pt", workdir, calib, val=trial_data.validation_arrays(data_dir))
+        sc = score(workdir / "ckpt.pt", workdir, calib, val=trial_data.validation_arrays(data_dir, workdir / "ckpt.pt"))
     record["score"] = sc
     record["timing"].update(score_s=sc["seconds"], total_s=round(time.perf_counter() - t_start, 3))
     return record
