@@ -138,6 +138,25 @@ def test_infeasible_configuration_never_trains(tmp_path, monkeypatch):
     assert "2 infeasible and not trained" in text
 
 
+def test_timeout_stops_the_trial_under_way_and_records_it_failed(tmp_path):
+    """--timeout reaches the training loop: a trial whose budget would take minutes stops at
+    the next step after the deadline and is recorded FAIL with the reason (a rerun replaces
+    it, as for any failed trial); no trial is left RUNNING and no further one starts."""
+    space = tmp_path / "long.toml"
+    space.write_text(TINY.format(budget=5.0).replace("epochs = 1", "epochs = 1000"))
+    out = tmp_path / "r"
+    t0 = time.monotonic()
+    code, text = run_cli("search", space, "--trials", "3", "--timeout", "2", "-o", out)
+    assert code == 0, text
+    assert time.monotonic() - t0 < 120  # 1000 epochs would take far longer
+    trials = states(f"sqlite:///{out / 'search.db'}", "long")
+    assert [t.state.name for t in trials] == ["FAIL"]
+    a = trials[0].user_attrs
+    assert a["phase"] == "training" and a["error"].startswith("stopped by --timeout during training, at step ")
+    assert a["timing"]["train_s"] > 0
+    assert "failed in its training phase (stopped by --timeout" in text and "1 failed" in text
+
+
 # ---- whole studies -------------------------------------------------------------------------
 @pytest.mark.slow
 def test_small_space_runs_to_completion_on_sqlite_and_resumes(tmp_path):

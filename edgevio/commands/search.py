@@ -22,8 +22,8 @@ from edgevio.errors import UserError
 @click.option("--jobs", type=click.IntRange(min=1), default=1, show_default=True,
               help="Worker processes on this machine, on the same storage.")
 @click.option("--timeout", type=click.FloatRange(min=0, min_open=True), default=None,
-              help="Stop starting trials after this many seconds (a trial under way finishes: bound it "
-                   "with the space's [budget] seconds).")
+              help="Stop after this many seconds: no trial starts after it, and a trial still training "
+                   "stops at its next step and is recorded failed (reason: the timeout).")
 @click.option("--data", default="synthetic", show_default=True,
               help="'synthetic', or a directory with train.npz [val.npz] ('window', 'pose') as `train` reads.")
 @click.option("--heartbeat", type=click.IntRange(min=1), default=10, show_default=True,

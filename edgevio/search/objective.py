@@ -28,6 +28,11 @@ class TrialContext:
     results: Path          # RESULTS/: trials/<number>/ and the data cache live there
     data: str = "synthetic"
     pruner: Any = None     # the Optuna pruner the study was opened with
+    deadline: float | None = None  # time.time() at which --timeout runs out: training stops there
+
+
+class SearchTimeout(Exception):
+    """The search's --timeout ran out during a trial's training: the trial fails with this reason."""
 
 
 def make_pruner(name: str):
@@ -80,12 +85,14 @@ def train_config(space: Space, train_kw: dict, data_dir: str):
 def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, results: Path, workdir: Path,
                data: str = "synthetic", on_epoch: Callable[[dict], bool] | None = None,
                on_phase: Callable[[str, dict], None] = lambda phase, info: None,
-               record: dict[str, Any] | None = None) -> dict[str, Any]:
+               record: dict[str, Any] | None = None, deadline: float | None = None) -> dict[str, Any]:
     """Pre-filter, then (if feasible) train and score one configuration; the trial's record
     (filled into `record` as it goes, so a pruned trial's caller still has its timings).
 
     on_phase(phase, info) is told of each phase as it starts ("prefilter", "training",
-    "scoring") and of the pre-filter's result ("prefiltered"), before training starts."""
+    "scoring") and of the pre-filter's result ("prefiltered"), before training starts.
+    At `deadline` (a time.time() value) training stops at the next optimizer step, raising
+    SearchTimeout."""
     from edgevio.train.loop import train
 
     t_start = time.perf_counter()
@@ -117,8 +124,14 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
         stop = on_epoch(entry) if on_epoch is not None else False
         return bool(stop) or (bool(b["seconds"]) and time.perf_counter() - t_train >= float(b["seconds"]))
 
+    def step_done(at: dict) -> None:
+        if deadline is not None and time.time() >= deadline:
+            record["timing"]["train_s"] = round(time.perf_counter() - t_train, 3)
+            raise SearchTimeout(f"stopped by --timeout during training, at step {at['step']} "
+                                f"(epoch {at['epoch']}, {at['batch']} batches into it)")
+
     report = train(space.model, workdir / "ckpt.pt", train_config(space, train_kw, data_dir), progress=False,
-                   model_kwargs=model_kw, on_epoch=epoch_done)
+                   model_kwargs=model_kw, on_epoch=epoch_done, on_step=step_done)
     record["timing"]["train_s"] = round(time.perf_counter() - t_train, 3)
     record["epochs_trained"] = report["epochs_done"]
     on_phase("scoring", {})
@@ -161,7 +174,8 @@ def objective(trial, ctx: TrialContext):
     t0 = time.perf_counter()
     record: dict[str, Any] = {}
     try:
-        run_config(space, model_kw, train_kw, ctx.target, ctx.results, workdir, ctx.data, on_epoch, on_phase, record)
+        run_config(space, model_kw, train_kw, ctx.target, ctx.results, workdir, ctx.data, on_epoch, on_phase, record,
+                   ctx.deadline)
     except optuna.TrialPruned:
         if multi:
             # Optuna's TPE cannot rank the pruned trials of a multi-objective study (it asks
@@ -171,7 +185,9 @@ def objective(trial, ctx: TrialContext):
         raise
     except Exception as exc:  # a configuration the model or a stage refuses: the trial fails, the study goes on
         trial.set_user_attr("timing", dict(record.get("timing", {}), total_s=round(time.perf_counter() - t0, 3)))
-        trial.set_user_attr("error", f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"[:300])
+        why = str(exc) if isinstance(exc, SearchTimeout) else \
+            f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
+        trial.set_user_attr("error", why[:300])
         raise
     pre = record["prefilter"]
     trial.set_user_attr("timing", record["timing"])

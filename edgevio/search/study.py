@@ -133,11 +133,14 @@ def run_worker(spec: WorkerSpec, callbacks=()) -> None:
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     logging.getLogger("optuna").setLevel(logging.ERROR)  # failed trials are reported by the progress lines
+    # Optuna's timeout only stops starting trials; the deadline also stops the one under way
+    deadline = None if spec.timeout is None else time.time() + spec.timeout
     space = spaces.load(spec.space_path)
     pruner = make_pruner(space.pruner)
     storage = open_storage(spec.url, spec.heartbeat_s)
     study = open_study(spec.study, storage, space, spec.target, create=False, worker=spec.worker, pruner=pruner)
-    ctx = TrialContext(space=space, target=spec.target, results=Path(spec.results), data=spec.data, pruner=pruner)
+    ctx = TrialContext(space=space, target=spec.target, results=Path(spec.results), data=spec.data, pruner=pruner,
+                       deadline=deadline)
     study.optimize(lambda t: objective(t, ctx), n_trials=spec.n_trials, timeout=spec.timeout,
                    catch=(Exception,), callbacks=list(callbacks), gc_after_trial=True)
 

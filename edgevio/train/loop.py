@@ -96,13 +96,16 @@ def _l2_penalty(model):
 
 def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool = False,
           progress: bool = True, model_kwargs: dict[str, Any] | None = None,
-          on_epoch: Callable[[dict[str, Any]], bool | None] | None = None) -> dict[str, Any]:
+          on_epoch: Callable[[dict[str, Any]], bool | None] | None = None,
+          on_step: Callable[[dict[str, Any]], None] | None = None) -> dict[str, Any]:
     """Train zoo model `model_name` on its task (edgevio.train.tasks); checkpoints to `output`.
 
     model_kwargs override the zoo entry's constructor arguments; the checkpoint records the
     merged set, so export rebuilds the same architecture. on_epoch, if given, is called
     with each epoch's history entry after its checkpoint: a true return stops training
     there (a time budget); an exception it raises (a pruned search trial) propagates.
+    on_step, if given, is called with the progress ({"epoch", "batch", "step"}) after each
+    optimizer step; an exception it raises (a search's deadline) stops training there.
     """
     import torch
 
@@ -216,6 +219,8 @@ def train(model_name: str, output: str | Path, config: TrainConfig, resume: bool
             bar.set_postfix(epoch=state["epoch"], loss=f"{last_loss:.4f}")
             if state["step"] % config.checkpoint_every == 0:
                 save()
+            if on_step is not None:
+                on_step({k: state[k] for k in ("epoch", "batch", "step")})
         if state["batch"] >= per_epoch:
             vl, parts = val_loss()
             state["history"].append({"epoch": state["epoch"], "step": state["step"],
