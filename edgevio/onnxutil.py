@@ -3,6 +3,7 @@ attribute access, initializer and shape maps."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 from typing import Any
 
@@ -94,6 +95,7 @@ def validate_model(model: onnx.ModelProto, where: str) -> None:
 NUMERIC_INPUT_TYPES = {getattr(onnx.TensorProto, t) for t in (
     "FLOAT", "DOUBLE", "FLOAT16", "BFLOAT16", "INT8", "UINT8", "INT16", "UINT16", "INT32", "UINT32", "INT64", "UINT64")}
 MAX_NAME_CHARS = 4096
+_CONTROL = re.compile("[\x00-\x1f\x7f]")  # the control characters a name may not hold
 
 
 def _check_names(graph: onnx.GraphProto, where: str) -> None:
@@ -114,7 +116,7 @@ def _check_names(graph: onnx.GraphProto, where: str) -> None:
         if len(name) > MAX_NAME_CHARS:
             raise UserError(f"{where} has a {kind} name of {len(name)} characters ({name[:40]!r}...); "
                             f"names are limited to {MAX_NAME_CHARS}.")
-        if any(ord(c) < 32 or ord(c) == 127 for c in name):
+        if _CONTROL.search(name):
             raise UserError(f"{where} has a {kind} name with a control character ({name[:60]!r}); "
                             "rename it.")
 

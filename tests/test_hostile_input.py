@@ -651,3 +651,20 @@ if __name__ == "__main__":
         sums = [a + b for a, b in zip(sums, n)]
         print(f"{cls:20s} {n[0]:8d} {n[1]:18d} {n[2]:17d} {sum(n):6d}")
     print(f"{'all':20s} {sums[0]:8d} {sums[1]:18d} {sums[2]:17d} {sum(sums):6d}")
+
+
+@pytest.mark.parametrize("bad", ["a\x00b", "tab\there", "del\x7f", "\x1b[31mred"])
+def test_a_name_with_a_control_character_is_refused_in_one_sentence(bad):
+    import onnx
+    from onnx import TensorProto, helper
+
+    from edgevio.errors import UserError
+    from edgevio.onnxutil import validate_model
+
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4])
+    model = helper.make_model(helper.make_graph([helper.make_node("Relu", ["x"], ["y"], name=bad)], "g", [x], [y]))
+    with pytest.raises(UserError, match="has a node name with a control character"):
+        validate_model(model, "model m.onnx")
+    model.graph.node[0].name = "fine é name"
+    validate_model(onnx.shape_inference.infer_shapes(model), "model m.onnx")
