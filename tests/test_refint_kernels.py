@@ -502,3 +502,36 @@ def test_elementwise_plans_equal_the_kernels(rounding):
     run = K.mul_plan(pm, rounding)
     assert np.array_equal(run(a, b), K._mul_direct(a, b, pm, rounding))
     assert np.array_equal(run(a.astype(np.int32), b), K._mul_direct(a, b, pm, rounding))
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+@pytest.mark.parametrize("biased_out", [False, True])
+def test_conv_runner_equals_naive_loops(rounding, biased_out):
+    """The bound conv runner (buffers and views made once) computes conv's values, on every
+    layout it takes (stride 1 through im2col: 1x1, padded, dilated, grouped), into `out`
+    run after run; biased_out gives the bits of y + 128."""
+    bound = 0
+    for k, cfg in enumerate(CONV_CASES + MORE_CONV_CASES):
+        rng = np.random.default_rng(300 + k)
+        n = 3
+        wshape = (cfg["co"], cfg["c"] // cfg["g"]) + cfg["k"]
+        w = rng.integers(-127, 128, size=wshape, dtype=np.int8)
+        b = rng.integers(-5000, 5000, size=cfg["co"]).astype(np.int32)
+        m, s = quantize_multipliers(rng.uniform(1e-6, 3e-2, size=cfg["co"]) / (1000 if cfg.get("wmax") else 1))
+        p = {"strides": cfg["strides"], "pads": cfg["pads"], "dilations": cfg["dil"], "groups": cfg["g"],
+             "x_zp": int(rng.integers(-20, 20)), "y_zp": int(rng.integers(-10, 10)), "act_min": -120, "act_max": 127,
+             "x_shape4": [1, cfg["c"], *cfg["hw"]]}
+        plan = K.conv_plan(w, b, m, s, p, rounding)
+        run = K.conv_runner(plan, w.shape, p, (n, cfg["c"]) + cfg["hw"], biased_out)
+        if run is None:
+            continue
+        bound += 1
+        out = None
+        for rep in range(2):  # the second run reuses every buffer
+            x = rng.integers(-128, 128, size=(n, cfg["c"]) + cfg["hw"], dtype=np.int8)
+            want = naive_conv(x, w, b, m, s, p, rounding)
+            out = np.empty(want.shape, np.int8) if out is None else out
+            got = run(x, out)
+            assert got is out
+            assert np.array_equal(out.view(np.uint8) ^ 0x80 if biased_out else out, want.view(np.uint8) if biased_out else want)
+    assert bound >= 6

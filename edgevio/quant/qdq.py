@@ -268,7 +268,8 @@ def build_qdq_model(model: onnx.ModelProto, quantizable: dict[str, bool], qparam
                 out_nodes += pair_after(o)
     # constant DQ nodes first: they depend on nothing, and keep the node list topological
     nodes = b.nodes + out_nodes
-    inits = [i for i in model.graph.initializer if any(i.name in n.input for n in nodes)]
+    used = {name for n in nodes for name in n.input}
+    inits = [i for i in model.graph.initializer if i.name in used]
     inits += [numpy_helper.from_array(np.asarray(v), k) for k, v in sorted(b.new_inits.items())]
     graph = helper.make_graph(nodes, model.graph.name or "edgevio", list(graph_inputs(model)), list(model.graph.output), inits)
     opset = [helper.make_opsetid(o.domain, max(o.version, 13) if o.domain in ("", "ai.onnx") else o.version) for o in model.opset_import]

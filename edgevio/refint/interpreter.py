@@ -64,6 +64,13 @@ def _step_binder(prog: Program, step: Step):
             run = K.fc_runner(plan, x_shape, budget, biased_in, biased_out)
             return None if run is None else (run, x_shape[:-1] + plan.wmat.shape[-1:])
         return bind_fc
+    if step.op == "conv":
+        plan = K.conv_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], params, rounding)
+
+        def bind_conv(x_shape, budget, biased_in=False, biased_out=False):
+            run = None if biased_in else K.conv_runner(plan, c["weight"].shape, params, x_shape, biased_out)
+            return None if run is None else (run, (x_shape[0],) + tuple(params["y_shape4"][1:]))
+        return bind_conv
     if step.op == "lut":
         table = K.lut_plan(c["table"])
         return lambda x_shape, budget, biased_in=False, biased_out=False: (

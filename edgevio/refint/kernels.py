@@ -461,6 +461,79 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
 
 
+def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
+    """`run(x, out)`: conv_planned of an int8 x (any shape of x_shape's size; p["x_shape4"]
+    is its 4-D view) into the int8 array `out` of the (N, Co, Ho, Wo) result, with every
+    buffer and view bound once (as fc_runner does for fc): for the im2col path (not a
+    depthwise stride-1 conv, not a whole-plane window) at stride 1 in a fused requantization
+    mode, else None. The same numpy operations as conv_planned, in the same order, so the
+    same values; biased_out leaves the result's bits as y + 128 (see fc_runner)."""
+    n = x_shape[0]
+    _, c, h, w = p["x_shape4"]
+    co, g = weight_shape[0], p["groups"]
+    kh, kw = weight_shape[2:]
+    (dh, dw), rq = p["dilations"], plan.requant
+    top, left, bottom, right = p["pads"]
+    hp, wp = h + top + bottom, w + left + right
+    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+            or (weight_shape[1] == 1 and g == co)):
+        return None
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    length = hp * wp if (kh, kw) == (1, 1) else (ho - 1) * wp + wo
+    padded = np.full((n, c, hp, wp), p["x_zp"], np.int8) if any(p["pads"]) else None
+    inner = None if padded is None else padded[:, :, top:top + h, left:left + w]
+    cols = np.zeros((c, kh * kw, n, length), plan.dtype)
+    taps = [(cols[:, i * kw + j], i * dh * wp + j * dw) for i in range(kh) for j in range(kw)]
+    cols_g = cols.reshape(g, -1, n * length)
+    acc = np.empty(plan.wmat.shape[:2] + (n * length,), plan.dtype)
+    transposed = None
+    _product(plan, cols_g)  # times the two orientations for this shape once (exact either way)
+    if plan.orientation[cols_g.shape] == "transposed":
+        acc_t = np.empty((g, n * length, plan.wmat.shape[1]), plan.dtype)
+        transposed = (cols_g.transpose(0, 2, 1), plan.wmat.transpose(0, 2, 1), acc_t, acc_t.transpose(0, 2, 1))
+    acc3 = acc.reshape(co, n, length)
+    f, cst, ramp = rq._tiles(acc3.shape)
+    u = np.empty(acc3.shape, np.float64)
+    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
+    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    y = np.empty((co, n, length), np.uint8)
+    y_t = y.transpose(1, 0, 2)
+    whole = length == ho * wo  # no columns past the right edge to drop
+    x4, wmat = (n, c, h, w), plan.wmat
+    matmul, multiply, add, xor, clip = np.matmul, np.multiply, np.add, np.bitwise_xor, _clip
+
+    def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if padded is not None:
+            inner[...] = x.reshape(x4)
+            src = padded.reshape(n, c, hp * wp).transpose(1, 0, 2)
+        else:
+            src = x.reshape(n, c, hp * wp).transpose(1, 0, 2)
+        for dst, off in taps:
+            dst[...] = src[:, :, off:off + length]
+        if transposed is None:
+            matmul(wmat, cols_g, acc)
+        else:
+            matmul(transposed[0], transposed[1], transposed[2])
+            acc[...] = transposed[3]
+        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+        add(u, cst, u)
+        if r is not None:
+            clip(u, ramp[0], ramp[1], r)
+            add(u, r, u)
+        clip(u, lo, hi, u)
+        y[...] = u
+        if not biased_out:
+            xor(y, 0x80, y)
+        o = out.view(np.uint8).reshape(n, co, ho, wo)
+        if whole:
+            o.reshape(n, co, length)[...] = y_t
+        else:
+            o[...] = np.pad(y_t, ((0, 0), (0, 0), (0, ho * wp - length))).reshape(n, co, ho, wp)[:, :, :, :wo]
+        return out
+
+    return run
+
+
 def _whole_plane(xp: np.ndarray, plan: _Gemm, co: int, g: int) -> np.ndarray:
     """A conv whose window is the whole padded plane (one output position, any stride): its
     columns are the planes themselves, tap i*W + j being plane position (i, j), as in
