@@ -502,6 +502,16 @@ def test_elementwise_plans_equal_the_kernels(rounding):
     run = K.mul_plan(pm, rounding)
     assert np.array_equal(run(a, b), K._mul_direct(a, b, pm, rounding))
     assert np.array_equal(run(a.astype(np.int32), b), K._mul_direct(a, b, pm, rounding))
+    # the bound runner (index buffer made once), either operand broadcast, biased output
+    for op, p in (("add", pa), ("sub", pa), ("mul", pm)):
+        table = K.elementwise_table(op, p, rounding)
+        for x1, x2 in ((a, b), (b, a), (a, a[::-1].copy())):
+            want = K._lookup2(table, x1, x2)
+            out = np.empty(want.shape, np.int8)
+            assert K.elementwise_runner(table, x1.shape, x2.shape)(x1, x2, out) is out
+            assert np.array_equal(out, want)
+            K.elementwise_runner(table, x1.shape, x2.shape, biased_out=True)(x1, x2, out)
+            assert np.array_equal(out.view(np.uint8) ^ 0x80, want.view(np.uint8))
 
 
 @pytest.mark.parametrize("rounding", ["single", "double"])

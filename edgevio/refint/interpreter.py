@@ -71,6 +71,22 @@ def _step_binder(prog: Program, step: Step):
             run = None if biased_in else K.conv_runner(plan, c["weight"].shape, params, x_shape, biased_out)
             return None if run is None else (run, (x_shape[0],) + tuple(params["y_shape4"][1:]))
         return bind_conv
+    if step.op in ("add", "sub", "mul"):
+        table = K.elementwise_table(step.op, params, rounding)
+        consts = [prog.consts[name] if prog.tensors[name].kind == "const" else None for name in step.inputs]
+        if table is None or len(consts) != 2 or any(k is not None and k.dtype != np.int8 for k in consts):
+            return None
+        shapes1 = [tuple(prog.tensors[name].shape) for name in step.inputs]
+
+        def bind_elementwise(x_shape, budget, biased_in=False, biased_out=False):
+            if biased_in:
+                return None
+            shapes = [s if k is not None else (x_shape[0],) + s[1:] for s, k in zip(shapes1, consts)]
+            y_shape = np.broadcast_shapes(*shapes)
+            if y_shape[:1] != x_shape[:1]:  # two constants: the generic path broadcasts them
+                return None
+            return K.elementwise_runner(table, *shapes, biased_out), y_shape
+        return bind_elementwise
     if step.op == "lut":
         table = K.lut_plan(c["table"])
         return lambda x_shape, budget, biased_in=False, biased_out=False: (
@@ -265,8 +281,8 @@ class _Bound:
     """One thread's run of a session on n samples with its buffers made once.
 
     Values live in a list by position rather than a dict by name. fc steps (small, fused
-    requantization) and lut steps write into int8 buffers of their own, kept from run to
-    run: a program output gets a fresh array each run instead, and an output that is a view
+    requantization), conv steps through im2col at stride 1, add / sub / mul tables and lut
+    steps write into int8 buffers of their own, kept from run to run: a program output gets a fresh array each run instead, and an output that is a view
     of anything is copied, so no result a caller holds is ever overwritten. A buffer whose
     every reader is such a step holds its values in the biased form (x + 128 as uint8 bits,
     see kernels.fc_runner), which saves a pass each side. Every other step runs its kernel
@@ -304,7 +320,10 @@ class _Bound:
                 continue
             flags = (names[0] in biased, output in biased)
             runner, y_shape = bind(x_shape, budget, *flags) if any(flags) else bound
-            self.calls.append(self._buffered(runner, y_shape, args[0], o, shape, output in outputs))
+            if len(args) == 2:  # add / sub / mul
+                self.calls.append(self._buffered2(runner, y_shape, args, o, shape, output in outputs))
+            else:
+                self.calls.append(self._buffered(runner, y_shape, args[0], o, shape, output in outputs))
 
     @staticmethod
     def _generic(run, args, o, n, shape):
@@ -326,6 +345,24 @@ class _Bound:
 
         def call(vals):
             runner(vals[a], view)
+            vals[o] = buf
+        return call
+
+    @staticmethod
+    def _buffered2(runner, y_shape, args, o, shape, fresh):
+        """_buffered for a step of two operands."""
+        a, b = args
+        if fresh:
+            def call(vals):
+                out = np.empty(shape, np.int8)
+                runner(vals[a], vals[b], out.reshape(y_shape))
+                vals[o] = out
+            return call
+        buf = np.empty(shape, np.int8)
+        view = buf.reshape(y_shape)
+
+        def call(vals):
+            runner(vals[a], vals[b], view)
             vals[o] = buf
         return call
 

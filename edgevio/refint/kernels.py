@@ -825,14 +825,41 @@ def add_sub(a, b, p, rounding, subtract=False):
     return _lookup2(table, a, b)
 
 
+def elementwise_table(op: str, p, rounding):
+    """The (256, 256) int8 table of an add / sub / mul step (indexed by the operands' bits),
+    or None when its parameters are not plain integers (the direct kernel then runs)."""
+    if op in ("add", "sub"):
+        key = _scalars(p, _ADD_PARAMS)
+        return None if key is None else _table(("add_sub", rounding, op == "sub") + key, lambda: _add_sub_direct(
+            _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, op == "sub"))
+    key = _scalars(p, _MUL_PARAMS)
+    return None if key is None else _table(("mul", rounding) + key, lambda: _mul_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
+
+
 def add_sub_plan(p, rounding, subtract=False):
     """`run(a, b)`: add_sub with these parameters, its table found once rather than per call."""
-    key = _scalars(p, _ADD_PARAMS)
-    if key is None:
+    table = elementwise_table("sub" if subtract else "add", p, rounding)
+    if table is None:
         return lambda a, b: _add_sub_direct(a, b, p, rounding, subtract)
-    table = _table(("add_sub", rounding, subtract) + key, lambda: _add_sub_direct(
-        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, subtract))
     return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _add_sub_direct(a, b, p, rounding, subtract)
+
+
+def elementwise_runner(table: np.ndarray, a_shape: tuple, b_shape: tuple, biased_out: bool = False):
+    """`run(a, b, out)`: table[bits(a), bits(b)] for int8 a of a_shape and b of b_shape
+    (broadcasting) into the int8 array `out`, as _lookup2 computes it, with its index buffer
+    made once; biased_out writes the bits of y + 128 (see fc_runner)."""
+    flat = np.ascontiguousarray((table ^ np.int8(-128)) if biased_out else table).reshape(-1)
+    idx = np.empty(np.broadcast_shapes(a_shape, b_shape), np.uint16)
+    left_shift, bitwise_or, take = np.left_shift, np.bitwise_or, flat.take
+
+    def run(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+        left_shift(a.view(np.uint8), 8, out=idx, dtype=np.uint16)
+        bitwise_or(idx, b.view(np.uint8), out=idx)
+        take(idx, None, out, "wrap")  # see _lookup2
+        return out
+
+    return run
 
 
 def _add_sub_direct(a, b, p, rounding, subtract=False):
@@ -855,11 +882,9 @@ def mul(a, b, p, rounding):
 
 def mul_plan(p, rounding):
     """`run(a, b)`: mul with these parameters, its table found once rather than per call."""
-    key = _scalars(p, _MUL_PARAMS)
-    if key is None:
+    table = elementwise_table("mul", p, rounding)
+    if table is None:
         return lambda a, b: _mul_direct(a, b, p, rounding)
-    table = _table(("mul", rounding) + key, lambda: _mul_direct(
-        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
     return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _mul_direct(a, b, p, rounding)
 
 
