@@ -189,6 +189,7 @@ MORE_CONV_CASES = [
     dict(c=4, co=4, hw=(1, 50), k=(1, 50), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=4),
     dict(c=3, co=5, hw=(2, 3), k=(3, 4), strides=[2, 1], pads=[1, 0, 0, 1], dil=[1, 1], g=1),
     dict(c=2, co=4, hw=(1, 7), k=(1, 7), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=2),
+    dict(c=5, co=5, hw=(1, 20), k=(1, 5), strides=[1, 1], pads=[0, 2, 0, 2], dil=[1, 2], g=5),  # CSA's depthwise, dilated
     # 128 * sum|w| >= 2^24: too large for float32 columns, the float64 product must take over
     dict(c=132, co=2, hw=(1, 3), k=(1, 8), strides=[1, 1], pads=[0, 3, 0, 4], dil=[1, 1], g=1, wmax=True),
 ]
@@ -517,10 +518,10 @@ def test_elementwise_plans_equal_the_kernels(rounding):
 @pytest.mark.parametrize("rounding", ["single", "double"])
 @pytest.mark.parametrize("biased_out", [False, True])
 def test_conv_runner_equals_naive_loops(rounding, biased_out):
-    """The bound conv runner (buffers and views made once) computes conv's values, on every
-    layout it takes (stride 1 through im2col: 1x1, padded, dilated, grouped), into `out`
+    """The bound conv runners (buffers and views made once) compute conv's values, on every
+    layout they take (stride 1: im2col 1x1, padded, dilated, grouped; depthwise), into `out`
     run after run; biased_out gives the bits of y + 128."""
-    bound = 0
+    bound = depthwise = 0
     for k, cfg in enumerate(CONV_CASES + MORE_CONV_CASES):
         rng = np.random.default_rng(300 + k)
         n = 3
@@ -532,10 +533,12 @@ def test_conv_runner_equals_naive_loops(rounding, biased_out):
              "x_zp": int(rng.integers(-20, 20)), "y_zp": int(rng.integers(-10, 10)), "act_min": -120, "act_max": 127,
              "x_shape4": [1, cfg["c"], *cfg["hw"]]}
         plan = K.conv_plan(w, b, m, s, p, rounding)
-        run = K.conv_runner(plan, w.shape, p, (n, cfg["c"]) + cfg["hw"], biased_out)
+        run = (K.conv_runner(plan, w.shape, p, (n, cfg["c"]) + cfg["hw"], biased_out)
+               or K.depthwise_runner(plan, w.shape, p, (n, cfg["c"]) + cfg["hw"], biased_out))
         if run is None:
             continue
         bound += 1
+        depthwise += cfg["g"] == cfg["c"] == cfg["co"]
         out = None
         for rep in range(2):  # the second run reuses every buffer
             x = rng.integers(-128, 128, size=(n, cfg["c"]) + cfg["hw"], dtype=np.int8)
@@ -544,4 +547,4 @@ def test_conv_runner_equals_naive_loops(rounding, biased_out):
             got = run(x, out)
             assert got is out
             assert np.array_equal(out.view(np.uint8) ^ 0x80 if biased_out else out, want.view(np.uint8) if biased_out else want)
-    assert bound >= 6
+    assert bound >= 7 and depthwise >= 2

@@ -68,7 +68,8 @@ def _step_binder(prog: Program, step: Step):
         plan = K.conv_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], params, rounding)
 
         def bind_conv(x_shape, budget, biased_in=False, biased_out=False):
-            run = None if biased_in else K.conv_runner(plan, c["weight"].shape, params, x_shape, biased_out)
+            run = None if biased_in else (K.conv_runner(plan, c["weight"].shape, params, x_shape, biased_out)
+                                          or K.depthwise_runner(plan, c["weight"].shape, params, x_shape, biased_out))
             return None if run is None else (run, (x_shape[0],) + tuple(params["y_shape4"][1:]))
         return bind_conv
     if step.op in ("add", "sub", "mul"):
@@ -281,7 +282,7 @@ class _Bound:
     """One thread's run of a session on n samples with its buffers made once.
 
     Values live in a list by position rather than a dict by name. fc steps (small, fused
-    requantization), conv steps through im2col at stride 1, add / sub / mul tables and lut
+    requantization), conv steps at stride 1 (im2col or depthwise), add / sub / mul tables and lut
     steps write into int8 buffers of their own, kept from run to run: a program output gets a fresh array each run instead, and an output that is a view
     of anything is copied, so no result a caller holds is ever overwritten. A buffer whose
     every reader is such a step holds its values in the biased form (x + 128 as uint8 bits,

@@ -534,6 +534,67 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
     return run
 
 
+def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
+    """`run(x, out)`: conv_planned of a depthwise stride-1 conv (_depthwise_stride1, not a
+    whole-plane window) in a fused requantization mode, bound once as conv_runner is; else
+    None. The same numpy operations in the same order, so the same values."""
+    n = x_shape[0]
+    _, c, h, w = p["x_shape4"]
+    co, g = weight_shape[0], p["groups"]
+    kh, kw = weight_shape[2:]
+    (dh, dw), rq = p["dilations"], plan.requant
+    top, left, bottom, right = p["pads"]
+    hp, wp = h + top + bottom, w + left + right
+    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+            or not (weight_shape[1] == 1 and g == co)):
+        return None
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    total = n * hp * wp
+    length = total - (dh * (kh - 1) * wp + dw * (kw - 1))
+    padded = np.full((n, c, hp, wp), p["x_zp"], np.int8) if any(p["pads"]) else None
+    inner = None if padded is None else padded[:, :, top:top + h, left:left + w]
+    src = np.empty((c, n, hp * wp), plan.dtype)
+    src_t, src_flat = src.transpose(1, 0, 2), src.reshape(c, total)
+    acc = np.zeros((c, total), plan.dtype)  # positions past `length` stay 0 (dropped)
+    head, term = acc[:, :length], np.empty((c, length), plan.dtype)
+    wm = plan.wmat.reshape(c, kh * kw)
+    taps = [(src_flat[:, i * dh * wp + j * dw:i * dh * wp + j * dw + length], wm[:, i * kw + j:i * kw + j + 1])
+            for i in range(kh) for j in range(kw)]
+    acc3 = acc.reshape(c, n, hp * wp)
+    f, cst, ramp = rq._tiles(acc3.shape)
+    u = np.empty(acc3.shape, np.float64)
+    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
+    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    y = np.empty((c, n, hp * wp), np.uint8)
+    y4 = y.reshape(c, n, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3)
+    x3, x4 = (n, c, hp * wp), (n, c, h, w)
+    multiply, add, xor, clip = np.multiply, np.add, np.bitwise_xor, _clip
+
+    def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if padded is not None:
+            inner[...] = x.reshape(x4)
+            src_t[...] = padded.reshape(x3)
+        else:
+            src_t[...] = x.reshape(x3)
+        multiply(taps[0][0], taps[0][1], head)
+        for tap, col in taps[1:]:
+            multiply(tap, col, term)
+            add(head, term, head)
+        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+        add(u, cst, u)
+        if r is not None:
+            clip(u, ramp[0], ramp[1], r)
+            add(u, r, u)
+        clip(u, lo, hi, u)
+        y[...] = u
+        if not biased_out:
+            xor(y, 0x80, y)
+        out.view(np.uint8).reshape(n, c, ho, wo)[...] = y4
+        return out
+
+    return run
+
+
 def _whole_plane(xp: np.ndarray, plan: _Gemm, co: int, g: int) -> np.ndarray:
     """A conv whose window is the whole padded plane (one output position, any stride): its
     columns are the planes themselves, tap i*W + j being plane position (i, j), as in
