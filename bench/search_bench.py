@@ -103,6 +103,11 @@ def main(argv: list[str]) -> int:
         print(f"| trial time not training (pre-filter + int8 scoring) | {t['other_share']:.1%} "
               f"(pre-filter {t['prefilter']:.0f} s = {t['prefilter'] / t['total']:.1%}, scoring {t['score']:.0f} s, "
               f"of {t['total']:.0f} s) |")
+    cpu = summary.get("cpu_s")
+    if cpu and cpu["other_share"] is not None:
+        print(f"| trial CPU time not training (pre-filter + int8 scoring) | {cpu['other_share']:.1%} "
+              f"(pre-filter {cpu['prefilter']:.0f} s = {cpu['prefilter'] / cpu['total']:.1%}, scoring {cpu['score']:.0f} s, "
+              f"of {cpu['total']:.0f} s) |")
     if b is not None:
         print(f"| best feasible int8 ATE (trial {b['number']}) | {b['ate_m']:.3f} m, {b['latency_us']:.0f} us, "
               f"{b['weights_bytes']:,} B |")

@@ -132,7 +132,8 @@ def test_infeasible_configuration_never_trains(tmp_path, monkeypatch):
     assert len(trials) == 2
     for t in trials:
         assert t.state.name == "COMPLETE" and t.user_attrs["prefilter"]["feasible"] is False
-        assert t.user_attrs["timing"]["train_s"] == 0.0
+        assert t.user_attrs["timing"]["train_s"] == 0.0 == t.user_attrs["timing"]["train_cpu_s"]
+        assert 0 < t.user_attrs["timing"]["prefilter_cpu_s"] <= t.user_attrs["timing"]["total_cpu_s"]
         assert t.system_attrs["constraints:latency_us_over"] > 0  # Optuna constraint: violated
     assert not glob.glob(str(out / "trials" / "*" / "ckpt.pt"))
     assert "2 infeasible and not trained" in text
@@ -153,7 +154,7 @@ def test_timeout_stops_the_trial_under_way_and_records_it_failed(tmp_path):
     assert [t.state.name for t in trials] == ["FAIL"]
     a = trials[0].user_attrs
     assert a["phase"] == "training" and a["error"].startswith("stopped by --timeout during training, at step ")
-    assert a["timing"]["train_s"] > 0
+    assert a["timing"]["train_s"] > 0 and a["timing"]["train_cpu_s"] > 0
     assert "failed in its training phase (stopped by --timeout" in text and "1 failed" in text
 
 
@@ -171,6 +172,8 @@ def test_small_space_runs_to_completion_on_sqlite_and_resumes(tmp_path):
     assert text.count("trial ") >= 3 and "best: trial" in text
     res = json.loads((out / "results.json").read_text())
     assert res["kind"] == "search" and res["counts"]["finished"] == 3
+    cpu = res["cpu_s"]  # the time split in CPU seconds too
+    assert 0 < cpu["train"] < cpu["total"] and 0 < cpu["other_share"] < 1 and cpu["score"] > 0
     assert res["best"]["train_command"].startswith("edgevio train seed000_csa_mcu")
     for name in ("pareto.json", "pareto.md", "best.json", "history.png", "pareto.png"):
         assert (out / name).stat().st_size > 0, name

@@ -95,19 +95,22 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
     SearchTimeout."""
     from edgevio.train.loop import train
 
-    t_start = time.perf_counter()
+    t_start, c_start = time.perf_counter(), time.process_time()
     b = space.budget
     on_phase("prefilter", {})
     pre = prefilter(space.model, model_kw, target, workdir, space.allow_cpu_steps, space.latency_budget_us,
                     seed=space.seed)
     on_phase("prefiltered", pre)
     record = {} if record is None else record
-    record.update(prefilter=pre, timing={"prefilter_s": pre["seconds"], "train_s": 0.0, "score_s": 0.0})
+    # wall seconds, and CPU seconds of this process (`_cpu_s`, all its threads): the CPU
+    # figures do not grow when other work shares the machine
+    record.update(prefilter=pre, timing={"prefilter_s": pre["seconds"], "train_s": 0.0, "score_s": 0.0,
+                                         "prefilter_cpu_s": _cpu(c_start), "train_cpu_s": 0.0, "score_cpu_s": 0.0})
     if not pre["feasible"]:
-        record["timing"]["total_s"] = round(time.perf_counter() - t_start, 3)
+        record["timing"].update(total_s=round(time.perf_counter() - t_start, 3), total_cpu_s=_cpu(c_start))
         return record
     seq_len = int(model_kw.get("seq_len", _zoo_kwarg(space.model, "seq_len", 50)))
-    t_data = time.perf_counter()  # generated once per window length and cached: not the trial's own cost
+    t_data, c_data = time.perf_counter(), time.process_time()  # generated once per window length, cached: not the trial's own cost
     heldout = None
     if data == "synthetic":
         data_dir = trial_data.synthetic_dir(results / "data", seq_len, int(b["num_sequences"]),
@@ -115,34 +118,43 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
         heldout = trial_data.heldout_sequences(int(b["heldout_sequences"]), space.seed, seq_len, float(b["duration_s"]))
     else:
         data_dir = Path(data)
-    record["timing"]["data_s"] = round(time.perf_counter() - t_data, 3)
+    record["timing"].update(data_s=round(time.perf_counter() - t_data, 3), data_cpu_s=_cpu(c_data))
     on_phase("training", {})
-    t_train = time.perf_counter()
+    t_train, c_train = time.perf_counter(), time.process_time()
+
+    def train_time() -> None:
+        record["timing"].update(train_s=round(time.perf_counter() - t_train, 3), train_cpu_s=_cpu(c_train))
 
     def epoch_done(entry: dict) -> bool:
-        record["timing"]["train_s"] = round(time.perf_counter() - t_train, 3)
+        train_time()
         stop = on_epoch(entry) if on_epoch is not None else False
         return bool(stop) or (bool(b["seconds"]) and time.perf_counter() - t_train >= float(b["seconds"]))
 
     def step_done(at: dict) -> None:
         if deadline is not None and time.time() >= deadline:
-            record["timing"]["train_s"] = round(time.perf_counter() - t_train, 3)
+            train_time()
             raise SearchTimeout(f"stopped by --timeout during training, at step {at['step']} "
                                 f"(epoch {at['epoch']}, {at['batch']} batches into it)")
 
     report = train(space.model, workdir / "ckpt.pt", train_config(space, train_kw, data_dir), progress=False,
                    model_kwargs=model_kw, on_epoch=epoch_done, on_step=step_done)
-    record["timing"]["train_s"] = round(time.perf_counter() - t_train, 3)
+    train_time()
     record["epochs_trained"] = report["epochs_done"]
     on_phase("scoring", {})
+    c_score = time.process_time()
     calib = trial_data.calibration_windows(data_dir, int(b["calibration_windows"]), space.seed)
     if heldout is not None:
         sc = score(workdir / "ckpt.pt", workdir, calib, heldout=heldout)
     else:
         sc = score(workdir / "ckpt.pt", workdir, calib, val=trial_data.validation_arrays(data_dir, workdir / "ckpt.pt"))
     record["score"] = sc
-    record["timing"].update(score_s=sc["seconds"], total_s=round(time.perf_counter() - t_start, 3))
+    record["timing"].update(score_s=sc["seconds"], score_cpu_s=_cpu(c_score),
+                            total_s=round(time.perf_counter() - t_start, 3), total_cpu_s=_cpu(c_start))
     return record
+
+
+def _cpu(since: float) -> float:
+    return round(time.process_time() - since, 3)
 
 
 def objective(trial, ctx: TrialContext):
@@ -171,8 +183,11 @@ def objective(trial, ctx: TrialContext):
         return False
 
     workdir = ctx.results / "trials" / f"{trial.number:05d}"
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     record: dict[str, Any] = {}
+
+    def timing() -> dict:  # a pruned or failed trial's, to where it stopped
+        return dict(record.get("timing", {}), total_s=round(time.perf_counter() - t0, 3), total_cpu_s=_cpu(c0))
     try:
         run_config(space, model_kw, train_kw, ctx.target, ctx.results, workdir, ctx.data, on_epoch, on_phase, record,
                    ctx.deadline)
@@ -181,10 +196,10 @@ def objective(trial, ctx: TrialContext):
             # Optuna's TPE cannot rank the pruned trials of a multi-objective study (it asks
             # for the study's one direction): a pruned trial counts as infeasible instead.
             trial.set_constraint("pruned", 1.0)
-        trial.set_user_attr("timing", dict(record.get("timing", {}), total_s=round(time.perf_counter() - t0, 3)))
+        trial.set_user_attr("timing", timing())
         raise
     except Exception as exc:  # a configuration the model or a stage refuses: the trial fails, the study goes on
-        trial.set_user_attr("timing", dict(record.get("timing", {}), total_s=round(time.perf_counter() - t0, 3)))
+        trial.set_user_attr("timing", timing())
         why = str(exc) if isinstance(exc, SearchTimeout) else \
             f"{type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}"
         trial.set_user_attr("error", why[:300])

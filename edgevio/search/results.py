@@ -117,6 +117,15 @@ def summarize(study, space, target: str) -> dict[str, Any]:
     # the synthetic data is generated once per window length (cached): not counted in the trials
     total = sum(x.get("total_s", 0.0) - x.get("data_s", 0.0) for x in timing)
     train = sum(x.get("train_s", 0.0) for x in timing)
+    # the same split in CPU seconds (trials recorded by an edgevio without them: none)
+    cpu = None
+    if timing and all("total_cpu_s" in x for x in timing):
+        cpu_total = sum(x["total_cpu_s"] - x.get("data_cpu_s", 0.0) for x in timing)
+        cpu_train = sum(x.get("train_cpu_s", 0.0) for x in timing)
+        cpu = {"total": round(cpu_total, 1), "train": round(cpu_train, 1), "other": round(cpu_total - cpu_train, 1),
+               "prefilter": round(sum(x.get("prefilter_cpu_s", 0.0) for x in timing), 1),
+               "score": round(sum(x.get("score_cpu_s", 0.0) for x in timing), 1),
+               "other_share": round((cpu_total - cpu_train) / cpu_total, 4) if cpu_total else None}
     return {
         "kind": "search", "study": study.study_name, "space": space.path, "model": space.model, "target": target,
         "objectives": list(space.objectives), "metric": _metric(best),
@@ -131,6 +140,7 @@ def summarize(study, space, target: str) -> dict[str, Any]:
                    "prefilter": round(sum(x.get("prefilter_s", 0.0) for x in timing), 1),
                    "score": round(sum(x.get("score_s", 0.0) for x in timing), 1),
                    "other_share": round((total - train) / total, 4) if total else None},
+        "cpu_s": cpu,
         "pareto_front": front, "best": best_rec, "trials": records, "files": list(FILES),
     }
 
@@ -158,6 +168,10 @@ def front_table(summary: dict) -> str:
         lines += ["", f"time: {t['total']:.0f} s in trials (data generation excluded), {t['train']:.0f} s training; "
                       f"everything but training {t['other_share']:.1%} (pre-filter {t['prefilter']:.0f} s, "
                       f"int8 scoring {t['score']:.0f} s)"]
+    c = summary.get("cpu_s")
+    if c and c["other_share"] is not None:
+        lines += [f"CPU time: {c['total']:.0f} s in trials, {c['train']:.0f} s training; everything but training "
+                  f"{c['other_share']:.1%} (pre-filter {c['prefilter']:.0f} s, int8 scoring {c['score']:.0f} s)"]
     return "\n".join(lines) + "\n"
 
 
