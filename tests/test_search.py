@@ -158,6 +158,27 @@ def test_timeout_stops_the_trial_under_way_and_records_it_failed(tmp_path):
     assert "failed in its training phase (stopped by --timeout" in text and "1 failed" in text
 
 
+def test_storage_url_study_is_opened_once_before_anything_is_written(tmp_path, monkeypatch):
+    """With --storage the study is opened (reachable, fits the space) before RESULTS/ is
+    written, and that one study object serves the run; the worker loads it for itself."""
+    from edgevio.search import study as studies
+
+    opened = []
+    real = studies.open_study
+
+    def counting(*a, **k):
+        opened.append(k.get("create", a[4] if len(a) > 4 else None))
+        return real(*a, **k)
+
+    monkeypatch.setattr(studies, "open_study", counting)
+    out = tmp_path / "r"
+    code, text = run_cli("search", tiny_space(tmp_path, budget_ms=0.01), "--trials", "1", "-o", out, "--quiet",
+                         "--storage", f"sqlite:///{tmp_path / 'shared.db'}")
+    assert code == 0, text
+    assert opened == [True, False]  # the command's one, then the worker's
+    assert len(states(f"sqlite:///{tmp_path / 'shared.db'}")) == 1 and not (out / "search.db").exists()
+
+
 # ---- whole studies -------------------------------------------------------------------------
 @pytest.mark.slow
 def test_small_space_runs_to_completion_on_sqlite_and_resumes(tmp_path):
