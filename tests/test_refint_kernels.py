@@ -190,6 +190,8 @@ MORE_CONV_CASES = [
     dict(c=3, co=5, hw=(2, 3), k=(3, 4), strides=[2, 1], pads=[1, 0, 0, 1], dil=[1, 1], g=1),
     dict(c=2, co=4, hw=(1, 7), k=(1, 7), strides=[1, 1], pads=[0, 0, 0, 0], dil=[1, 1], g=2),
     dict(c=5, co=5, hw=(1, 20), k=(1, 5), strides=[1, 1], pads=[0, 2, 0, 2], dil=[1, 2], g=5),  # CSA's depthwise, dilated
+    dict(c=4, co=4, hw=(1, 60), k=(1, 25), strides=[1, 1], pads=[0, 12, 0, 12], dil=[1, 1], g=4),  # a long kernel
+    dict(c=3, co=3, hw=(1, 40), k=(1, 9), strides=[1, 1], pads=[0, 8, 0, 8], dil=[1, 2], g=3),
     # 128 * sum|w| >= 2^24: too large for float32 columns, the float64 product must take over
     dict(c=132, co=2, hw=(1, 3), k=(1, 8), strides=[1, 1], pads=[0, 3, 0, 4], dil=[1, 1], g=1, wmax=True),
 ]
@@ -547,4 +549,4 @@ def test_conv_runner_equals_naive_loops(rounding, biased_out):
             got = run(x, out)
             assert got is out
             assert np.array_equal(out.view(np.uint8) ^ 0x80 if biased_out else out, want.view(np.uint8) if biased_out else want)
-    assert bound >= 7 and depthwise >= 2
+    assert bound >= 9 and depthwise >= 4

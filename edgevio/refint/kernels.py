@@ -537,7 +537,8 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
 def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
     """`run(x, out)`: conv_planned of a depthwise stride-1 conv (_depthwise_stride1, not a
     whole-plane window) in a fused requantization mode, bound once as conv_runner is; else
-    None. The same numpy operations in the same order, so the same values."""
+    None. The same exact integer sums (one einsum for a long 1-D kernel) and the same
+    requantization operations, so the same values."""
     n = x_shape[0]
     _, c, h, w = p["x_shape4"]
     co, g = weight_shape[0], p["groups"]
@@ -560,6 +561,14 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
     wm = plan.wmat.reshape(c, kh * kw)
     taps = [(src_flat[:, i * dh * wp + j * dw:i * dh * wp + j * dw + length], wm[:, i * kw + j:i * kw + j + 1])
             for i in range(kh) for j in range(kw)]
+    # A long 1-D kernel (CSA's 9 to 49 taps) as one einsum over the taps' strided view: a
+    # pass per tap costs more beyond ~8 taps. Exact in any summation order (see _gemm_dtype).
+    windows = None
+    if kh == 1 and kw >= 9:
+        step = src_flat.strides[1]
+        windows = np.lib.stride_tricks.as_strided(src_flat, (c, length, kw), (src_flat.strides[0], step, dw * step),
+                                                  writeable=False)
+        wk = np.ascontiguousarray(wm)
     acc3 = acc.reshape(c, n, hp * wp)
     f, cst, ramp = rq._tiles(acc3.shape)
     u = np.empty(acc3.shape, np.float64)
@@ -576,10 +585,13 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
             src_t[...] = padded.reshape(x3)
         else:
             src_t[...] = x.reshape(x3)
-        multiply(taps[0][0], taps[0][1], head)
-        for tap, col in taps[1:]:
-            multiply(tap, col, term)
-            add(head, term, head)
+        if windows is not None:
+            np.einsum("clk,ck->cl", windows, wk, out=head)
+        else:
+            multiply(taps[0][0], taps[0][1], head)
+            for tap, col in taps[1:]:
+                multiply(tap, col, term)
+                add(head, term, head)
         multiply(acc3, f, u)  # as _Requant.__call__, fused modes
         add(u, cst, u)
         if r is not None:
