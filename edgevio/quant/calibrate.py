@@ -102,6 +102,9 @@ def _session(model: onnx.ModelProto, quiet: bool = False):
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     so.log_severity_level = 4 if quiet else 3  # quiet: a probe whose failure is expected
     so.intra_op_num_threads = 2
+    # threads that sleep between ops rather than spin: a spin-wait burns a core that the
+    # search's other trials (or other users) need, for no change in any value
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
     try:
         return ort.InferenceSession(model.SerializeToString(), so, providers=["CPUExecutionProvider"])
     except Exception as exc:  # onnxruntime's Fail / InvalidGraph / NotImplemented: one sentence
