@@ -110,7 +110,8 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
         record["timing"].update(total_s=round(time.perf_counter() - t_start, 3), total_cpu_s=_cpu(c_start))
         return record
     seq_len = int(model_kw.get("seq_len", _zoo_kwarg(space.model, "seq_len", 50)))
-    t_data, c_data = time.perf_counter(), time.process_time()  # generated once per window length, cached: not the trial's own cost
+    # generated once per window length and cached: not the trial's own cost
+    t_data, c_data = time.perf_counter(), time.process_time()
     heldout = None
     if data == "synthetic":
         data_dir = trial_data.synthetic_dir(results / "data", seq_len, int(b["num_sequences"]),
