@@ -15,6 +15,10 @@ them in software) and placed by the profile's operator table. Its latency is the
 and the two free NPU coefficients (cycles per step, depthwise MACs per cycle) minimize the
 largest ratio between estimate and board figure (TinyBERT's "over 100 ms" counts as met at
 or above 100 ms). Four figures and two coefficients: a first-order model, not a simulator.
+
+It then asks whether the Resize steps in software, rather than the depthwise rate, could
+carry MoveNet's slowness: the depthwise rate is held at the dense one (a plausible NPU)
+and the Resize cost per output element is fitted instead, with the cycles per step.
 """
 
 from __future__ import annotations
@@ -64,7 +68,8 @@ def features(path: Path, profile) -> dict[str, float]:
 
     prog = load_program(path, profile.rounding, partial=True)
     table, cost = ch.rules(profile), ch.cost_model(profile)
-    f = dict(dense=0.0, depthwise=0.0, steps=0.0, elements=0.0, cpu_int8=0.0, float_macs=0.0, float_elements=0.0)
+    f = dict(dense=0.0, depthwise=0.0, steps=0.0, elements=0.0, cpu_int8=0.0, float_macs=0.0, float_elements=0.0,
+             resize_elements=0.0)
     for step in prog.steps:
         pl = ch.place(prog, step, table, "cpu")
         fa = pl["facts"]
@@ -77,23 +82,26 @@ def features(path: Path, profile) -> dict[str, float]:
         elif fa["op"] == "cpu":
             f["float_macs"] += fa["macs"]
             f["float_elements"] += fa["out_elements"]
+            if step.params.get("onnx_op") == "Resize":  # a part of float_elements, for the Resize fit
+                f["resize_elements"] += fa["out_elements"]
         else:
             f["cpu_int8"] += ch.step_cycles("cpu", fa, cost)
     return f
 
 
-def estimate_ms(f, cost, per_step, dw_rate) -> float:
+def estimate_ms(f, cost, per_step, dw_rate, resize_cycles=FLOAT_CYCLES_PER_ELEMENT) -> float:
     npu = (f["dense"] / (cost["npu_macs_per_cycle"] * cost["npu_utilization"]) + f["depthwise"] / dw_rate
            + f["elements"] / cost["npu_elements_per_cycle"] + f["steps"] * per_step) / cost["npu_hz"]
     cpu = (f["cpu_int8"] + f["float_macs"] * cost["cpu_cycles_per_mac"]
-           + f["float_elements"] * FLOAT_CYCLES_PER_ELEMENT) / cost["cpu_hz"]
+           + (f["float_elements"] - f["resize_elements"]) * FLOAT_CYCLES_PER_ELEMENT
+           + f["resize_elements"] * resize_cycles) / cost["cpu_hz"]
     return 1e3 * (npu + cpu)
 
 
-def worst_ratio(feats, cost, per_step, dw_rate) -> float:
+def worst_ratio(feats, cost, per_step, dw_rate, resize_cycles=FLOAT_CYCLES_PER_ELEMENT) -> float:
     worst = 0.0
     for name, f in feats.items():
-        r = math.log(estimate_ms(f, cost, per_step, dw_rate) / BOARD_MS[name])
+        r = math.log(estimate_ms(f, cost, per_step, dw_rate, resize_cycles) / BOARD_MS[name])
         worst = max(worst, abs(min(r, 0.0)) if name == "tinybert" else abs(r))
     return math.exp(worst)
 
@@ -115,6 +123,15 @@ def main(argv: list[str]) -> int:
         err, per_step, dw_rate = min(grid)
         print(f"fit: npu_cycles_per_step = {per_step:.0f}, npu_depthwise_macs_per_cycle = {dw_rate:g} "
               f"(float CPU steps at {FLOAT_CYCLES_PER_ELEMENT:g} cycles an element); worst ratio {err:.2f}x")
+        dense_rate = cost["npu_macs_per_cycle"] * cost["npu_utilization"]
+        alt = min((worst_ratio(feats, cost, c, dense_rate, r), c, r) for c in np.arange(5000, 15001, 250)
+                  for r in (10, 20, 30, 50, 75, 100, 150, 200, 300, 500, 1000, 2000))
+        print("Resize output elements (float, software): "
+              + ", ".join(f"{n} {f['resize_elements']:,.0f}" for n, f in feats.items()))
+        print(f"alternative: depthwise at the dense rate ({dense_rate:g} MAC/cycle), Resize fitted: "
+              f"npu_cycles_per_step = {alt[1]:.0f}, {alt[2]:g} cycles a resized element; worst ratio {alt[0]:.2f}x ("
+              + ", ".join(f"{n} {estimate_ms(f, cost, alt[1], dense_rate, alt[2]):.3g} ms" for n, f in feats.items())
+              + ")")
         print(f"\nthe profile as it is ({profile.path}):")
         print("| model | MACs | steps (NPU) | check's estimate | board | ratio |\n|---|---:|---:|---:|---:|---:|")
         for n in names:
