@@ -282,9 +282,10 @@ class _Bound:
     """One thread's run of a session on n samples with its buffers made once.
 
     Values live in a list by position rather than a dict by name. fc steps (small, fused
-    requantization), conv steps at stride 1 (im2col or depthwise), add / sub / mul tables and lut
-    steps write into int8 buffers of their own, kept from run to run: a program output gets a fresh array each run instead, and an output that is a view
-    of anything is copied, so no result a caller holds is ever overwritten. A buffer whose
+    requantization), conv steps at stride 1 (im2col or depthwise, fused requantization),
+    add / sub / mul tables and lut steps write into int8 buffers of their own, kept from
+    run to run: a program output gets a fresh array each run instead, and an output that
+    is a view of anything is copied, so no result a caller holds is ever overwritten. A buffer whose
     every reader is such a step holds its values in the biased form (x + 128 as uint8 bits,
     see kernels.fc_runner), which saves a pass each side. Every other step runs its kernel
     as _execute does. The values are _execute's.
