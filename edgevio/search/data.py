@@ -44,11 +44,15 @@ def heldout_sequences(num_sequences: int, seed: int, seq_len: int, duration_s: f
     return seed000_dataset(num_sequences, seed + SCORE_SEED_OFFSET, duration_s=duration_s, T=seq_len)
 
 
+@functools.lru_cache(maxsize=4)
 def calibration_windows(data_dir: Path, n: int, seed: int) -> np.ndarray:
-    """n training windows (unscaled), picked at random: the int8 model's calibration set."""
+    """n training windows (unscaled), picked at random: the int8 model's calibration set.
+    Kept per directory: every trial of a window length reads the same (read-only) set."""
     x = fileio.read_npz(data_dir / "train.npz", "training data")["window"]
     pick = np.random.default_rng(seed).permutation(len(x))[:n]
-    return x[np.sort(pick)]
+    windows = x[np.sort(pick)]
+    windows.flags.writeable = False
+    return windows
 
 
 def validation_arrays(data_dir: Path, checkpoint: Path) -> tuple[np.ndarray, np.ndarray]:

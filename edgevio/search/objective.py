@@ -142,14 +142,14 @@ def run_config(space: Space, model_kw: dict, train_kw: dict, target: str, result
     train_time()
     record["epochs_trained"] = report["epochs_done"]
     on_phase("scoring", {})
-    c_score = time.process_time()
+    t_score, c_score = time.perf_counter(), time.process_time()
     calib = trial_data.calibration_windows(data_dir, int(b["calibration_windows"]), space.seed)
     if heldout is not None:
         sc = score(workdir / "ckpt.pt", workdir, calib, heldout=heldout)
     else:
         sc = score(workdir / "ckpt.pt", workdir, calib, val=trial_data.validation_arrays(data_dir, workdir / "ckpt.pt"))
     record["score"] = sc
-    record["timing"].update(score_s=sc["seconds"], score_cpu_s=_cpu(c_score),
+    record["timing"].update(score_s=round(time.perf_counter() - t_score, 3), score_cpu_s=_cpu(c_score),
                             total_s=round(time.perf_counter() - t_start, 3), total_cpu_s=_cpu(c_start))
     return record
 
