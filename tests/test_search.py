@@ -132,10 +132,51 @@ def test_infeasible_configuration_never_trains(tmp_path, monkeypatch):
     assert len(trials) == 2
     for t in trials:
         assert t.state.name == "COMPLETE" and t.user_attrs["prefilter"]["feasible"] is False
-        assert t.user_attrs["timing"]["train_s"] == 0.0
+        assert t.user_attrs["timing"]["train_s"] == 0.0 == t.user_attrs["timing"]["train_cpu_s"]
+        assert 0 < t.user_attrs["timing"]["prefilter_cpu_s"] <= t.user_attrs["timing"]["total_cpu_s"]
         assert t.system_attrs["constraints:latency_us_over"] > 0  # Optuna constraint: violated
     assert not glob.glob(str(out / "trials" / "*" / "ckpt.pt"))
     assert "2 infeasible and not trained" in text
+
+
+def test_timeout_stops_the_trial_under_way_and_records_it_failed(tmp_path):
+    """--timeout reaches the training loop: a trial whose budget would take minutes stops at
+    the next step after the deadline and is recorded FAIL with the reason (a rerun replaces
+    it, as for any failed trial); no trial is left RUNNING and no further one starts."""
+    space = tmp_path / "long.toml"
+    space.write_text(TINY.format(budget=5.0).replace("epochs = 1", "epochs = 1000"))
+    out = tmp_path / "r"
+    t0 = time.monotonic()
+    code, text = run_cli("search", space, "--trials", "3", "--timeout", "2", "-o", out)
+    assert code == 0, text
+    assert time.monotonic() - t0 < 120  # 1000 epochs would take far longer
+    trials = states(f"sqlite:///{out / 'search.db'}", "long")
+    assert [t.state.name for t in trials] == ["FAIL"]
+    a = trials[0].user_attrs
+    assert a["phase"] == "training" and a["error"].startswith("stopped by --timeout during training, at step ")
+    assert a["timing"]["train_s"] > 0 and a["timing"]["train_cpu_s"] > 0
+    assert "failed in its training phase (stopped by --timeout" in text and "1 failed" in text
+
+
+def test_storage_url_study_is_opened_once_before_anything_is_written(tmp_path, monkeypatch):
+    """With --storage the study is opened (reachable, fits the space) before RESULTS/ is
+    written, and that one study object serves the run; the worker loads it for itself."""
+    from edgevio.search import study as studies
+
+    opened = []
+    real = studies.open_study
+
+    def counting(*a, **k):
+        opened.append(k.get("create", a[4] if len(a) > 4 else None))
+        return real(*a, **k)
+
+    monkeypatch.setattr(studies, "open_study", counting)
+    out = tmp_path / "r"
+    code, text = run_cli("search", tiny_space(tmp_path, budget_ms=0.01), "--trials", "1", "-o", out, "--quiet",
+                         "--storage", f"sqlite:///{tmp_path / 'shared.db'}")
+    assert code == 0, text
+    assert opened == [True, False]  # the command's one, then the worker's
+    assert len(states(f"sqlite:///{tmp_path / 'shared.db'}")) == 1 and not (out / "search.db").exists()
 
 
 # ---- whole studies -------------------------------------------------------------------------
@@ -152,6 +193,8 @@ def test_small_space_runs_to_completion_on_sqlite_and_resumes(tmp_path):
     assert text.count("trial ") >= 3 and "best: trial" in text
     res = json.loads((out / "results.json").read_text())
     assert res["kind"] == "search" and res["counts"]["finished"] == 3
+    cpu = res["cpu_s"]  # the time split in CPU seconds too
+    assert 0 < cpu["train"] < cpu["total"] and 0 < cpu["other_share"] < 1 and cpu["score"] > 0
     assert res["best"]["train_command"].startswith("edgevio train seed000_csa_mcu")
     for name in ("pareto.json", "pareto.md", "best.json", "history.png", "pareto.png"):
         assert (out / name).stat().st_size > 0, name
@@ -285,3 +328,48 @@ def test_unknown_optimizer_is_one_sentence(tmp_path):
 
     with pytest.raises(UserError, match="optimizer 'lion' is not one of adam, adamw, sgd"):
         train("seed000_csa_mcu", tmp_path / "a.pt", TrainConfig(**TINY_TRAIN, optimizer="lion"), progress=False)
+
+
+# ---- the int8 score ------------------------------------------------------------------------
+def test_batched_int8_rollout_equals_each_sequence_alone_byte_for_byte(tmp_path):
+    """The scoring rollout runs the held-out sequences side by side through the integer
+    reference (one batch row each; the feedback is sequential within a sequence only): its
+    poses are those of rolling each sequence out on its own, byte for byte, also once the
+    shorter sequence has ended and the batch shrinks."""
+    from edgevio.data.windows import seed000_dataset
+    from edgevio.demo import shipped_checkpoint
+    from edgevio.search.scoring import int8_model
+    from edgevio.train.evaluate import rollout_with
+
+    calib = seed000_dataset(1, 0, duration_s=4.0, T=50)["inputs"][:8]
+    predict, compose, mean, scale = int8_model(shipped_checkpoint(), tmp_path, calib)
+    held = seed000_dataset(3, 7, duration_s=4.0, T=50)
+    ids = held["sequence_ids"]
+    keep = np.ones(len(ids), bool)
+    keep[np.flatnonzero(ids == ids[0])[-5:]] = False  # the first sequence ends 5 windows early
+    x, ids = held["inputs"][keep], ids[keep]
+    together = rollout_with(predict, x, ids, mean, scale, compose)
+    for s in np.unique(ids):
+        ix = np.flatnonzero(ids == s)
+        alone = rollout_with(predict, x[ix], ids[ix], mean, scale, compose)
+        assert alone.tobytes() == together[ix].tobytes()
+    assert np.all(np.isfinite(together))
+
+
+def test_data_dir_scoring_windows_are_trains_validation_split(tmp_path):
+    """With --data DIR the int8 score uses the validation windows `train` held out: val.npz,
+    else the last 10 % of train.npz (the task's own split, not a copy of it)."""
+    from edgevio import fileio
+    from edgevio.data.windows import seed000_dataset
+    from edgevio.demo import shipped_checkpoint
+    from edgevio.search.data import validation_arrays
+
+    d = seed000_dataset(1, 3, duration_s=4.0, T=50)
+    x, y = d["inputs"].astype(np.float32), d["targets"].astype(np.float32)
+    fileio.write_npz(tmp_path / "train.npz", {"window": x, "pose": y})
+    vx, vy = validation_arrays(tmp_path, shipped_checkpoint())
+    k = len(x) // 10
+    assert np.array_equal(vx, x[-k:]) and np.array_equal(vy, y[-k:])
+    fileio.write_npz(tmp_path / "val.npz", {"window": x[:5], "pose": y[:5]})
+    vx, vy = validation_arrays(tmp_path, shipped_checkpoint())
+    assert np.array_equal(vx, x[:5]) and np.array_equal(vy, y[:5])

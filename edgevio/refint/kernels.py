@@ -462,6 +462,8 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     co = weight_shape[0]
     g = p["groups"]
     xp = _pad4(x, p["pads"], p["x_zp"], tag="pad")
+    if tuple(weight_shape[2:]) == xp.shape[2:] and tuple(p["dilations"]) == (1, 1):
+        return _whole_plane(xp, plan, co, g)
     if weight_shape[1] == 1 and g == co and tuple(p["strides"]) == (1, 1):
         return _depthwise_stride1(xp, plan, weight_shape[2:], p["dilations"])
     cols, out_hw, pitch = _im2col(xp, weight_shape[2:], p["strides"], p["dilations"], plan.dtype)
@@ -469,6 +471,164 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     acc = _product(plan, cols.reshape(g, -1, n * length))
     y = plan.requant(acc.reshape(co, n, length), out=_scratch("y", (co, n, length), plan.requant.dtype))
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
+
+
+def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
+    """`run(x, out)`: conv_planned of an int8 x (any shape of x_shape's size; p["x_shape4"]
+    is its 4-D view) into the int8 array `out` of the (N, Co, Ho, Wo) result, with every
+    buffer and view bound once (as fc_runner does for fc): for the im2col path (not a
+    depthwise stride-1 conv, not a whole-plane window) at stride 1 in a fused requantization
+    mode, else None. The same numpy operations as conv_planned, in the same order, so the
+    same values; biased_out leaves the result's bits as y + 128 (see fc_runner)."""
+    n = x_shape[0]
+    _, c, h, w = p["x_shape4"]
+    co, g = weight_shape[0], p["groups"]
+    kh, kw = weight_shape[2:]
+    (dh, dw), rq = p["dilations"], plan.requant
+    top, left, bottom, right = p["pads"]
+    hp, wp = h + top + bottom, w + left + right
+    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+            or (weight_shape[1] == 1 and g == co)):
+        return None
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    length = hp * wp if (kh, kw) == (1, 1) else (ho - 1) * wp + wo
+    padded = np.full((n, c, hp, wp), p["x_zp"], np.int8) if any(p["pads"]) else None
+    inner = None if padded is None else padded[:, :, top:top + h, left:left + w]
+    cols = np.zeros((c, kh * kw, n, length), plan.dtype)
+    taps = [(cols[:, i * kw + j], i * dh * wp + j * dw) for i in range(kh) for j in range(kw)]
+    cols_g = cols.reshape(g, -1, n * length)
+    acc = np.empty(plan.wmat.shape[:2] + (n * length,), plan.dtype)
+    transposed = None
+    _product(plan, cols_g)  # times the two orientations for this shape once (exact either way)
+    if plan.orientation[cols_g.shape] == "transposed":
+        acc_t = np.empty((g, n * length, plan.wmat.shape[1]), plan.dtype)
+        transposed = (cols_g.transpose(0, 2, 1), plan.wmat.transpose(0, 2, 1), acc_t, acc_t.transpose(0, 2, 1))
+    acc3 = acc.reshape(co, n, length)
+    f, cst, ramp = rq._tiles(acc3.shape)
+    u = np.empty(acc3.shape, np.float64)
+    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
+    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    y = np.empty((co, n, length), np.uint8)
+    y_t = y.transpose(1, 0, 2)
+    whole = length == ho * wo  # no columns past the right edge to drop
+    x4, wmat = (n, c, h, w), plan.wmat
+    matmul, multiply, add, xor, clip = np.matmul, np.multiply, np.add, np.bitwise_xor, _clip
+
+    def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if padded is not None:
+            inner[...] = x.reshape(x4)
+            src = padded.reshape(n, c, hp * wp).transpose(1, 0, 2)
+        else:
+            src = x.reshape(n, c, hp * wp).transpose(1, 0, 2)
+        for dst, off in taps:
+            dst[...] = src[:, :, off:off + length]
+        if transposed is None:
+            matmul(wmat, cols_g, acc)
+        else:
+            matmul(transposed[0], transposed[1], transposed[2])
+            acc[...] = transposed[3]
+        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+        add(u, cst, u)
+        if r is not None:
+            clip(u, ramp[0], ramp[1], r)
+            add(u, r, u)
+        clip(u, lo, hi, u)
+        y[...] = u
+        if not biased_out:
+            xor(y, 0x80, y)
+        o = out.view(np.uint8).reshape(n, co, ho, wo)
+        if whole:
+            o.reshape(n, co, length)[...] = y_t
+        else:
+            o[...] = np.pad(y_t, ((0, 0), (0, 0), (0, ho * wp - length))).reshape(n, co, ho, wp)[:, :, :, :wo]
+        return out
+
+    return run
+
+
+def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
+    """`run(x, out)`: conv_planned of a depthwise stride-1 conv (_depthwise_stride1, not a
+    whole-plane window) in a fused requantization mode, bound once as conv_runner is; else
+    None. The same exact integer sums (one einsum for a long 1-D kernel) and the same
+    requantization operations, so the same values."""
+    n = x_shape[0]
+    _, c, h, w = p["x_shape4"]
+    co, g = weight_shape[0], p["groups"]
+    kh, kw = weight_shape[2:]
+    (dh, dw), rq = p["dilations"], plan.requant
+    top, left, bottom, right = p["pads"]
+    hp, wp = h + top + bottom, w + left + right
+    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+            or not (weight_shape[1] == 1 and g == co)):
+        return None
+    ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
+    total = n * hp * wp
+    length = total - (dh * (kh - 1) * wp + dw * (kw - 1))
+    padded = np.full((n, c, hp, wp), p["x_zp"], np.int8) if any(p["pads"]) else None
+    inner = None if padded is None else padded[:, :, top:top + h, left:left + w]
+    src = np.empty((c, n, hp * wp), plan.dtype)
+    src_t, src_flat = src.transpose(1, 0, 2), src.reshape(c, total)
+    acc = np.zeros((c, total), plan.dtype)  # positions past `length` stay 0 (dropped)
+    head, term = acc[:, :length], np.empty((c, length), plan.dtype)
+    wm = plan.wmat.reshape(c, kh * kw)
+    taps = [(src_flat[:, i * dh * wp + j * dw:i * dh * wp + j * dw + length], wm[:, i * kw + j:i * kw + j + 1])
+            for i in range(kh) for j in range(kw)]
+    # A long 1-D kernel (CSA's 9 to 49 taps) as one einsum over the taps' strided view: a
+    # pass per tap costs more beyond ~8 taps. Exact in any summation order (see _gemm_dtype).
+    windows = None
+    if kh == 1 and kw >= 9:
+        step = src_flat.strides[1]
+        windows = np.lib.stride_tricks.as_strided(src_flat, (c, length, kw), (src_flat.strides[0], step, dw * step),
+                                                  writeable=False)
+        wk = np.ascontiguousarray(wm)
+    acc3 = acc.reshape(c, n, hp * wp)
+    f, cst, ramp = rq._tiles(acc3.shape)
+    u = np.empty(acc3.shape, np.float64)
+    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
+    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    y = np.empty((c, n, hp * wp), np.uint8)
+    y4 = y.reshape(c, n, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3)
+    x3, x4 = (n, c, hp * wp), (n, c, h, w)
+    multiply, add, xor, clip = np.multiply, np.add, np.bitwise_xor, _clip
+
+    def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
+        if padded is not None:
+            inner[...] = x.reshape(x4)
+            src_t[...] = padded.reshape(x3)
+        else:
+            src_t[...] = x.reshape(x3)
+        if windows is not None:
+            np.einsum("clk,ck->cl", windows, wk, out=head)
+        else:
+            multiply(taps[0][0], taps[0][1], head)
+            for tap, col in taps[1:]:
+                multiply(tap, col, term)
+                add(head, term, head)
+        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+        add(u, cst, u)
+        if r is not None:
+            clip(u, ramp[0], ramp[1], r)
+            add(u, r, u)
+        clip(u, lo, hi, u)
+        y[...] = u
+        if not biased_out:
+            xor(y, 0x80, y)
+        out.view(np.uint8).reshape(n, c, ho, wo)[...] = y4
+        return out
+
+    return run
+
+
+def _whole_plane(xp: np.ndarray, plan: _Gemm, co: int, g: int) -> np.ndarray:
+    """A conv whose window is the whole padded plane (one output position, any stride): its
+    columns are the planes themselves, tap i*W + j being plane position (i, j), as in
+    _im2col; one product per group instead of a copy per tap."""
+    n, c, hp, wp = xp.shape
+    cols = _scratch("cols", (c, hp * wp, n), plan.dtype)
+    cols[...] = xp.reshape(n, c, hp * wp).transpose(1, 2, 0)
+    acc = _product(plan, cols.reshape(g, -1, n))
+    y = plan.requant(acc.reshape(co, n, 1), out=_scratch("y", (co, n, 1), np.int8))
+    return np.array(y.transpose(1, 0, 2)).reshape(n, co, 1, 1)
 
 
 def _depthwise_stride1(xp: np.ndarray, plan: _Gemm, kernel, dilations) -> np.ndarray:
@@ -724,10 +884,12 @@ def _lookup2(table: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
         return _lookup1(np.ascontiguousarray(table[:, _bits(b).item()]), a)
     if a.size == 1 and b.shape == shape:
         return _lookup1(table[_bits(a).item()], b)
-    idx = _scratch("idx", shape, np.intp)
-    np.left_shift(_bits(a), 8, out=idx, dtype=np.intp)
+    # the index bits(a) * 256 + bits(b) fits a uint16, which take() reads directly (mode
+    # "wrap" never wraps: the table has 65536 entries); an intp index costs a wider pass
+    idx = _scratch("idx16", shape, np.uint16)
+    np.left_shift(_bits(a), 8, out=idx, dtype=np.uint16)
     np.bitwise_or(idx, _bits(b), out=idx)
-    return np.take(table.reshape(-1), idx)
+    return table.reshape(-1).take(idx, None, np.empty(shape, table.dtype), "wrap")
 
 
 def _is_int8(*xs) -> bool:
@@ -748,6 +910,43 @@ def add_sub(a, b, p, rounding, subtract=False):
     return _lookup2(table, a, b)
 
 
+def elementwise_table(op: str, p, rounding):
+    """The (256, 256) int8 table of an add / sub / mul step (indexed by the operands' bits),
+    or None when its parameters are not plain integers (the direct kernel then runs)."""
+    if op in ("add", "sub"):
+        key = _scalars(p, _ADD_PARAMS)
+        return None if key is None else _table(("add_sub", rounding, op == "sub") + key, lambda: _add_sub_direct(
+            _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding, op == "sub"))
+    key = _scalars(p, _MUL_PARAMS)
+    return None if key is None else _table(("mul", rounding) + key, lambda: _mul_direct(
+        _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
+
+
+def add_sub_plan(p, rounding, subtract=False):
+    """`run(a, b)`: add_sub with these parameters, its table found once rather than per call."""
+    table = elementwise_table("sub" if subtract else "add", p, rounding)
+    if table is None:
+        return lambda a, b: _add_sub_direct(a, b, p, rounding, subtract)
+    return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _add_sub_direct(a, b, p, rounding, subtract)
+
+
+def elementwise_runner(table: np.ndarray, a_shape: tuple, b_shape: tuple, biased_out: bool = False):
+    """`run(a, b, out)`: table[bits(a), bits(b)] for int8 a of a_shape and b of b_shape
+    (broadcasting) into the int8 array `out`, as _lookup2 computes it, with its index buffer
+    made once; biased_out writes the bits of y + 128 (see fc_runner)."""
+    flat = np.ascontiguousarray((table ^ np.int8(-128)) if biased_out else table).reshape(-1)
+    idx = np.empty(np.broadcast_shapes(a_shape, b_shape), np.uint16)
+    left_shift, bitwise_or, take = np.left_shift, np.bitwise_or, flat.take
+
+    def run(a: np.ndarray, b: np.ndarray, out: np.ndarray) -> np.ndarray:
+        left_shift(a.view(np.uint8), 8, out=idx, dtype=np.uint16)
+        bitwise_or(idx, b.view(np.uint8), out=idx)
+        take(idx, None, out, "wrap")  # see _lookup2
+        return out
+
+    return run
+
+
 def _add_sub_direct(a, b, p, rounding, subtract=False):
     ls = p["left_shift"]
     sa = _rq(a.astype(np.float64) - p["a_zp"], p["a_mult"], p["a_shift"], rounding, ls).astype(np.int64)
@@ -764,6 +963,14 @@ def mul(a, b, p, rounding):
     table = _table(("mul", rounding) + key, lambda: _mul_direct(
         _INT8_BY_BITS[:, None], _INT8_BY_BITS[None, :], p, rounding))
     return _lookup2(table, a, b)
+
+
+def mul_plan(p, rounding):
+    """`run(a, b)`: mul with these parameters, its table found once rather than per call."""
+    table = elementwise_table("mul", p, rounding)
+    if table is None:
+        return lambda a, b: _mul_direct(a, b, p, rounding)
+    return lambda a, b: _lookup2(table, a, b) if _is_int8(a, b) else _mul_direct(a, b, p, rounding)
 
 
 def _mul_direct(a, b, p, rounding):
@@ -865,6 +1072,17 @@ def lut_runner(plan: LutPlan, biased_in: bool = False, biased_out: bool = False)
 
 
 def maxpool(x, p):
+    """Non-overlapping windows (stride = kernel, no padding, no dilation: a global pool
+    among them) as one reduction over a tiled view, else maxpool_taps; the same maxima."""
+    (kh, kw), n, c, h, w = p["kernel"], *x.shape
+    if not any(p["pads"]) and list(p["strides"]) == [kh, kw] and list(p["dilations"]) == [1, 1]:
+        ho, wo = h // kh, w // kw  # _out_size's floor with stride = kernel
+        return x[:, :, :ho * kh, :wo * kw].reshape(n, c, ho, kh, wo, kw).max(axis=(3, 5))
+    return maxpool_taps(x, p)
+
+
+def maxpool_taps(x, p):
+    """The maximum over kernel taps, tap by tap: the definition (any padding, stride, dilation)."""
     # padded taps hold -128, the int8 minimum, so they never win unless every tap is padding
     taps = _Taps(_pad4(x, p["pads"], -128), p["kernel"], p["strides"], p["dilations"])
     y = None

@@ -44,18 +44,24 @@ def heldout_sequences(num_sequences: int, seed: int, seq_len: int, duration_s: f
     return seed000_dataset(num_sequences, seed + SCORE_SEED_OFFSET, duration_s=duration_s, T=seq_len)
 
 
+@functools.lru_cache(maxsize=4)
 def calibration_windows(data_dir: Path, n: int, seed: int) -> np.ndarray:
-    """n training windows (unscaled), picked at random: the int8 model's calibration set."""
+    """n training windows (unscaled), picked at random: the int8 model's calibration set.
+    Kept per directory: every trial of a window length reads the same (read-only) set."""
     x = fileio.read_npz(data_dir / "train.npz", "training data")["window"]
     pick = np.random.default_rng(seed).permutation(len(x))[:n]
-    return x[np.sort(pick)]
+    windows = x[np.sort(pick)]
+    windows.flags.writeable = False
+    return windows
 
 
-def validation_arrays(data_dir: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(windows, poses) of DIR's validation set (its val.npz, else the last 10 % as train does)."""
-    if (data_dir / "val.npz").is_file():
-        v = fileio.read_npz(data_dir / "val.npz", "validation data")
-        return v["window"], v["pose"]
-    t = fileio.read_npz(data_dir / "train.npz", "training data")
-    k = max(1, len(t["window"]) // 10)
-    return t["window"][-k:], t["pose"][-k:]
+def validation_arrays(data_dir: Path, checkpoint: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(windows, poses) of DIR's validation set as `train` split it for the checkpoint's
+    model (its task's load: val.npz, else the last 10 % of train.npz)."""
+    from edgevio.train.checkpoint import load_checkpoint, model_from_checkpoint
+    from edgevio.train.loop import TrainConfig
+    from edgevio.train.tasks import TASKS
+
+    ckpt = load_checkpoint(checkpoint)
+    split = TASKS[ckpt["task"]].load(str(data_dir), model_from_checkpoint(ckpt, checkpoint), TrainConfig(data=str(data_dir)))
+    return split.val_x, split.val_y
