@@ -178,6 +178,9 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
     if bias_correction:
         biases, _ = _corrected_biases(model, carried, qparams, consts, per_tensor, fit_d, len(fit), shapes, batch)
         consts = {**consts, **biases}
+        heads, _ = biascorr.correct_outputs(
+            model, carried, consts, lambda c: qdq.build_qdq_model(model, carried, qparams, c, per_tensor), fit_d, batch)
+        consts = {**consts, **heads}
     qmodel = qdq.build_qdq_model(model, carried, qparams, consts, per_tensor)
     outs = [o.name for o in model.graph.output if o.name in tensors]
     sq = measure_sqnr(model, qmodel, outs, val_d, batch)
@@ -269,6 +272,14 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
             biases, recs = biascorr.correct_biases(wl, inputs, consts, per_tensor, fixed)
             weight_consts = {**consts, **biases}
             steps["bias_correction"] = {"seconds": round(time.perf_counter() - t1, 3), "layers": recs}
+    if use_bc:  # then the mean error the whole int8 network leaves at each output it can reach
+        t1 = time.perf_counter()
+        heads, recs = biascorr.correct_outputs(
+            prepared, carried, weight_consts,
+            lambda c: qdq.build_qdq_model(prepared, carried, qparams, c, per_tensor, fixed),
+            layers.spaced_subset(calib, n, HELDBACK_SAMPLES), batch)
+        weight_consts = {**weight_consts, **heads}
+        steps["output_bias_correction"] = {"seconds": round(time.perf_counter() - t1, 3), "layers": recs}
     qmodel = qdq.build_qdq_model(prepared, carried, qparams, weight_consts, per_tensor, fixed)
     try:
         onnx.checker.check_model(qmodel)
@@ -337,7 +348,8 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
         tried = ", ".join(f"eq {'on' if t['equalization'] else 'off'}/bc {'on' if t['bias_correction'] else 'off'} "
                           f"{_db(t['heldback_sqnr_db'])}" for t in sel["trials"])
         lines.append(f"held-back output SQNR dB: {tried} ({sel['seconds']:.1f} s)")
-    for key, title in (("adaround", "AdaRound"), ("bias_correction", "bias correction")):
+    for key, title in (("adaround", "AdaRound"), ("bias_correction", "bias correction"),
+                       ("output_bias_correction", "output bias correction (whole network's mean error)")):
         st = steps.get(key)
         if st is None:
             continue
