@@ -191,3 +191,62 @@ def test_method_auto_names_each_tensors_method(conv1d):
     assert methods and methods <= {"minmax", "percentile", "entropy", "mse"}
     assert sum(rep["steps"]["range_methods"]["count"].values()) == len([t for t in rep["tensors"].values() if "range_method" in t])
     _lowered_agrees(root / "auto.q.onnx")
+
+
+def _near_constant_head_model() -> onnx.ModelProto:
+    """x -> Gemm (tiny weights, spread biases) -> HardSwish -> Gemm -> y: the hidden tensor
+    is nearly its bias, so its per-channel int8 rounding is the same on every sample and
+    reaches y as one fixed error through the HardSwish, where neither Gemm's own input and
+    weights show it (seed003_mcu's neck and heads)."""
+    rng = np.random.default_rng(3)
+    w1 = (rng.standard_normal((8, 32)) * 1e-5).astype(np.float32)
+    b1 = rng.uniform(0.1, 1.0, 32).astype(np.float32)
+    b1[0] = 20.0  # one wide channel: a coarse int8 step for all of them
+    w2 = rng.standard_normal((32, 3)).astype(np.float32)
+    w2[0] = 0.01
+    # outputs near -1, 0.3 and 1: the middle one inside the int8 range, where its error shows
+    # (a constant output at the range's edge hides the error in saturation)
+    b2 = (np.array([-1.0, 0.3, 1.0]) - (b1 * np.clip(b1 + 3, 0, 6) / 6) @ w2).astype(np.float32)
+    nodes = [helper.make_node("Gemm", ["x", "w1", "b1"], ["h"], name="g1"),
+             helper.make_node("HardSwish", ["h"], ["a"], name="act"),
+             helper.make_node("Gemm", ["a", "w2", "b2"], ["y"], name="g2")]
+    inits = [numpy_helper.from_array(v, k) for k, v in (("w1", w1), ("b1", b1), ("w2", w2), ("b2", b2))]
+    g = helper.make_graph(nodes, "head", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 8])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 3])], inits)
+    return helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+
+
+def test_bias_correction_removes_the_networks_mean_error_at_the_output(tmp_path):
+    f, c = tmp_path / "head.onnx", tmp_path / "head.calib.npz"
+    onnx.save(_near_constant_head_model(), str(f))
+    fileio.write_npz(c, {"x": np.random.default_rng(0).standard_normal((300, 8)).astype(np.float32)})
+    held = {"x": np.random.default_rng(1).standard_normal((200, 8)).astype(np.float32)}
+    ref = ort_run(f, held)["y"].astype(np.float64)
+
+    def sqnr(q):
+        d = ort_run(q, held)["y"] - ref
+        return 10 * np.log10((ref ** 2).sum() / (d ** 2).sum())
+    quantize(f, c, tmp_path / "off.q.onnx", bias_correction="off", sqnr=False)
+    rep = quantize(f, c, tmp_path / "on.q.onnx", bias_correction="on", sqnr=False)
+    rec = rep["steps"]["output_bias_correction"]["layers"]["g2"]
+    assert rec["kept"] and rec["sqnr_after_db"] > rec["sqnr_before_db"]
+    assert sqnr(tmp_path / "on.q.onnx") > sqnr(tmp_path / "off.q.onnx") + 3
+    prog = lower_qdq(tmp_path / "on.q.onnx")
+    out = run_program(prog, quantize_inputs(prog, held))
+    for fname, qname in prog.float_outputs.items():
+        expect = requantize_float(prog, qname, ort_run(tmp_path / "on.q.onnx", held)[fname]).reshape(out[qname].shape)
+        assert agreement(out[qname], expect)[0] <= 1
+
+
+def test_output_heads_reach_through_a_concat():
+    from edgevio.quant import biascorr
+
+    model = _near_constant_head_model()
+    model.graph.node[2].output[0] = "y1"
+    model.graph.node.append(helper.make_node("Concat", ["y1", "a"], ["y"], name="cat", axis=1))
+    del model.graph.output[:]
+    model.graph.output.append(helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 35]))
+    consts = {i.name: numpy_helper.to_array(i) for i in model.graph.initializer}
+    carried = {n.name: True for n in model.graph.node}
+    axis, parts, nodes = biascorr.output_heads(model, carried, consts)["y"]
+    assert axis == 1 and parts == ["y1", "a"] and [n and n.name for n in nodes] == ["g2", None]
