@@ -34,7 +34,7 @@ ADAROUND_ITERS = 200
 VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
-    "default+adaround": {"adaround_iters": ADAROUND_ITERS},
+    "default+adaround": {"bias_correction": "auto", "adaround_iters": ADAROUND_ITERS},
 }
 
 
@@ -109,13 +109,33 @@ def _peak_rss_kib(fpath, calib, out) -> int:
     return int(res.stdout.strip().splitlines()[-1])
 
 
+def _sizes(quick: bool) -> tuple[int, int]:
+    """Calibration and held-out samples of both tables (the same, so they share MinMax)."""
+    return (300, 100) if quick else (1000, 500)
+
+
+def _versus_ort(fpath, cpath, calib, inp, held, tmp, method) -> dict:
+    """edgevio's plain `method` (no equalization, no bias correction: the same work as the
+    peer) and quantize_static's, from the same calibration set: seconds and held-out SQNR."""
+    from edgevio.quant.quantize import quantize
+
+    ours, peer = tmp / f"{fpath.stem}.{method}.q.onnx", tmp / f"{fpath.stem}.{method}.ort.q.onnx"
+    t0 = time.perf_counter()
+    quantize(fpath, cpath, ours, method=method, sqnr=False, equalization="off", bias_correction="off")
+    t1 = time.perf_counter()
+    _ort_quantize(fpath, calib, inp, peer, method)
+    t2 = time.perf_counter()
+    return {"seconds": t1 - t0, "ort_seconds": t2 - t1, "sqnr_db": round(_sqnr(fpath, ours, held), 2),
+            "ort_sqnr_db": round(_sqnr(fpath, peer, held), 2)}
+
+
 def run(quick: bool = False) -> list[dict]:
     from edgevio.lower.from_qdq import lower_qdq
     from edgevio.quant.quantize import quantize
     from edgevio.refint.interpreter import Session, quantize_inputs
 
     rows = []
-    n_cal = 300 if quick else 1000
+    n_cal, n_held = _sizes(quick)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in MODELS:
@@ -124,20 +144,16 @@ def run(quick: bool = False) -> list[dict]:
             calib = _data(inp, shape, n_cal, 0)
             cpath = tmp / f"{name}.calib.npz"
             fileio.write_npz(cpath, calib)
-            held = _data(inp, shape, 500, 1)
-            row = {"model": name, "calibration_samples": n_cal}
+            held = _data(inp, shape, n_held, 1)
+            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
             for method in ("minmax", "percentile"):
-                t0 = time.perf_counter()
-                quantize(fpath, cpath, tmp / f"{name}.{method}.q.onnx", method=method, sqnr=False,
-                         equalization="off", bias_correction="off")  # the same work as the peer
-                ours = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                _ort_quantize(fpath, calib, inp, tmp / f"{name}.{method}.ort.q.onnx", method)
-                peer = time.perf_counter() - t0
-                row[f"quantize_s_{method}"] = round(ours, 3)
-                row[f"ort_quantize_s_{method}"] = round(peer, 3)
-                row[f"sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.q.onnx", held), 2)
-                row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.ort.q.onnx", held), 2)
+                r = _versus_ort(fpath, cpath, calib, inp, held, tmp, method)
+                if method == "minmax":
+                    row["minmax_versus_ort"] = r  # the issue-13 table's MinMax cells
+                row[f"quantize_s_{method}"] = round(r["seconds"], 3)
+                row[f"ort_quantize_s_{method}"] = round(r["ort_seconds"], 3)
+                row[f"sqnr_db_{method}"] = r["sqnr_db"]
+                row[f"ort_sqnr_db_{method}"] = r["ort_sqnr_db"]
             t0 = time.perf_counter()
             quantize(fpath, cpath, tmp / f"{name}.q.onnx", method="mse", equalization="off",
                      bias_correction="off")  # mse, with the SQNR report
@@ -171,12 +187,15 @@ def run(quick: bool = False) -> list[dict]:
     return rows
 
 
-def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
+def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dict] | None = None) -> list[dict]:
     """Issue 13: per model, held-out output SQNR and quantize seconds of edgevio's variants
-    and of quantize_static MinMax / Entropy, all from the same calibration set."""
+    and of quantize_static MinMax / Entropy, all from the same calibration set. `minmax`:
+    model -> run()'s `minmax_versus_ort` (same sizes, seeds and work), not measured again."""
+    from edgevio.infer import run_onnxruntime
     from edgevio.quant.quantize import quantize
 
-    n_cal, n_held = (256, 100) if quick else (1000, 500)
+    n_cal, n_held = _sizes(quick)
+    minmax = minmax or {}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -188,7 +207,16 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
             fileio.write_npz(cpath, calib)
             held = _data(inp, shape, n_held, 1)
             row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
+            ref = run_onnxruntime(fpath, held)
+            y = next(iter(ref.values())).astype(np.float64)
+            # how much of the output the input moves: near 0, SQNR scores only a constant's offset
+            row["output_spread"] = float(y.std(axis=0).mean() / max(np.sqrt((y ** 2).mean()), 1e-30))
+            mm = minmax.get(name) or _versus_ort(fpath, cpath, calib, inp, held, tmp, "minmax")
+            row.update(seconds_minmax=round(mm["seconds"], 2), sqnr_db_minmax=mm["sqnr_db"],
+                       ort_seconds_minmax=round(mm["ort_seconds"], 2), ort_sqnr_db_minmax=mm["ort_sqnr_db"])
             for label, opts in VARIANTS.items():
+                if label == "minmax":
+                    continue
                 out = tmp / f"{name}.{label}.q.onnx"
                 t0 = time.perf_counter()
                 rep = quantize(fpath, cpath, out, sqnr=False, **opts)
@@ -197,31 +225,33 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
                 row[f"steps_{label}"] = {k: v.get("seconds") for k, v in rep["steps"].items()}
                 if "selection" in rep["steps"]:
                     row[f"chosen_{label}"] = rep["steps"]["selection"]["chosen"]
-            for method in ("minmax", "entropy"):
-                out = tmp / f"{name}.ort.{method}.q.onnx"
-                t0 = time.perf_counter()
-                _ort_quantize(fpath, calib, inp, out, method)
-                row[f"ort_seconds_{method}"] = round(time.perf_counter() - t0, 2)
-                row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, out, held), 2)
+            out = tmp / f"{name}.ort.entropy.q.onnx"
+            t0 = time.perf_counter()
+            _ort_quantize(fpath, calib, inp, out, "entropy")
+            row["ort_seconds_entropy"] = round(time.perf_counter() - t0, 2)
+            row["ort_sqnr_db_entropy"] = round(_sqnr(fpath, out, held), 2)
             rows.append(row)
     return rows
 
 
 def format_methods(rows: list[dict]) -> str:
     out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that + AdaRound | ORT MinMax | ORT Entropy "
-           "| bias-correction auto - best ORT | it chose |",
-           "|---|---|---|---|---|---|---|---|"]
+           "| bias-correction auto - best ORT | it chose | output spread |",
+           "|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = max(r["ort_sqnr_db_minmax"], r["ort_sqnr_db_entropy"])
         chosen = r.get("chosen_default") or {}
         picks = ", ".join(k.replace("_", " ") for k, v in chosen.items() if v) or "neither"
         cells = [f"{r[f'sqnr_db_{v}']} dB ({r[f'seconds_{v}']} s)" for v in VARIANTS]
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
-        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} |")
+        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
+                   f"| {r['output_spread']:.2g} |")
     n = rows[0] if rows else {}
     out.append("")
     out.append(f"held-out output SQNR against float ({n.get('heldout_samples')} samples N(0,1), "
-               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets")
+               f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets; "
+               "output spread: the float output's standard deviation over the held-out samples / its RMS "
+               "(near 0: the output is nearly a constant, and SQNR scores only that constant's offset)")
     return "\n".join(out)
 
 
@@ -286,6 +316,8 @@ if __name__ == "__main__":
     if "--methods" in sys.argv:
         print(format_methods(run_methods(quick)))
     else:
-        print(format_rows(run(quick)))
+        rows = run(quick)
+        print(format_rows(rows))
         print()
-        print(format_methods(run_methods(quick)))
+        print(format_methods(run_methods(quick, minmax={r["model"]: r["minmax_versus_ort"] for r in rows
+                                                        if "minmax_versus_ort" in r})))

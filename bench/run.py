@@ -25,7 +25,8 @@ def _quant_section() -> list[Table | str]:
     from bench import quant_bench
 
     rows = quant_bench.run()
-    return [quant_bench.format_rows(rows), quant_bench.format_methods(quant_bench.run_methods())]
+    shared = {r["model"]: r["minmax_versus_ort"] for r in rows if "minmax_versus_ort" in r}
+    return [quant_bench.format_rows(rows), quant_bench.format_methods(quant_bench.run_methods(minmax=shared))]
 
 
 def _sections() -> dict[str, Callable[[], list[Table | str]]]:
