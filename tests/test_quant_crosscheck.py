@@ -12,9 +12,26 @@ from edgevio.refint.interpreter import _compiled, _const_env, _execute, quantize
 from helpers import agreement, ort_run, requantize_float
 
 
-@pytest.mark.parametrize("name", testmodels.NAMES)
-def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
-    _, _, qpath = quantized_models[name]
+ELEMENTWISE = {"add", "sub"}
+
+
+def end_to_end_bound(prog: Program, qname: str) -> int:
+    """LSB bound of the reference against onnxruntime at output `qname`. Each step agrees
+    within 1 LSB on the same int8 inputs (test_every_integer_step_...): the 1 LSB is
+    onnxruntime computing in float32, whose result can fall on the other side of a .5
+    boundary that the integer program resolves exactly (residual_add under bias correction:
+    /a/Conv's exact value 63.499995 output steps, 8e-8 relative from the boundary, 64 in
+    onnxruntime, 63 here). When the output is written by an Add or Sub, that one code on an
+    input arrives there multiplied by the input's scale over the output's (residual_add: the
+    Add's 0.111 over the fused Relu output's 0.0526, 2.1), so up to ceil(ratio) codes."""
+    step = next(s for s in prog.steps if qname in s.outputs)
+    if step.op not in ELEMENTWISE:
+        return 1
+    ratios = [prog.tensors[i].scale / prog.tensors[qname].scale for i in step.inputs if prog.tensors[i].kind != "const"]
+    return max(1, int(np.ceil(max(ratios, default=1.0))))
+
+
+def _end_to_end(qpath, name, label):
     prog = lower_qdq(qpath)
     held_out = testmodels.calibration(name, 120, seed=99)
     ref = run_program(prog, quantize_inputs(prog, held_out))
@@ -22,7 +39,25 @@ def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
     for fname, qname in prog.float_outputs.items():
         expect = requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape)
         worst, same = agreement(ref[qname], expect)
-        assert worst <= 1 and same >= 0.98, f"{name}/{fname}: max diff {worst} LSB, {same:.2%} identical"
+        bound = end_to_end_bound(prog, qname)
+        assert worst <= bound and same >= 0.98, \
+            f"{label}/{fname}: max diff {worst} LSB (bound {bound}), {same:.2%} identical"
+
+
+@pytest.mark.parametrize("name", testmodels.NAMES)
+def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
+    _end_to_end(quantized_models[name][2], name, name)
+
+
+def test_bias_corrected_residual_add_within_its_propagated_bound(quantized_models, tmp_path):
+    from edgevio.quant.quantize import quantize
+
+    f, c, _ = quantized_models["residual_add"]
+    q = tmp_path / "bc.q.onnx"
+    quantize(f, c, q, sqnr=False, bias_correction="on")
+    prog = lower_qdq(q)
+    assert end_to_end_bound(prog, prog.float_outputs["y"]) == 3  # ceil(0.111 / 0.0526)
+    _end_to_end(q, "residual_add", "residual_add, bias correction on")
 
 
 def _isolated_step_agreement(qpath, prog: Program, data, rounding):
