@@ -27,7 +27,7 @@ from edgevio import fileio
 VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
-    "default+adaround": {"adaround_iters": 200},
+    "default+adaround": {"bias_correction": "auto", "adaround_iters": 200},
 }
 HELD_OUT_SEED = 1000  # edgevio.demo's
 N_HELD_SEQUENCES = 4

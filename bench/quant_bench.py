@@ -79,13 +79,23 @@ def _ort_quantize(fpath, data, name, out, method):
 
 
 def _sqnr(float_path, q_path, data) -> float:
+    return _sqnrs(float_path, q_path, data)[0]
+
+
+def _sqnrs(float_path, q_path, data) -> tuple[float, float]:
+    """Held-out output SQNR (dB) of the int8 model against float, and that of the output's
+    input-dependent part: signal the float output less its mean over the samples (per
+    element), noise the same. Where the output is nearly a constant the first scores only
+    how well int8 reproduces that constant; the second, what the input does to it."""
     from edgevio.infer import run_onnxruntime
 
     f = run_onnxruntime(float_path, data)
     q = run_onnxruntime(q_path, data)
     k = next(iter(f))
     ref, est = f[k].astype(np.float64), q[k].astype(np.float64)
-    return float(10 * np.log10((ref ** 2).sum() / max(((ref - est) ** 2).sum(), 1e-30)))
+    noise = max(((ref - est) ** 2).sum(), 1e-30)
+    return (round(float(10 * np.log10((ref ** 2).sum() / noise)), 2),
+            round(float(10 * np.log10(max(((ref - ref.mean(axis=0)) ** 2).sum(), 1e-300) / noise)), 2))
 
 
 # The child's own peak: VmHWM of its address space. (ru_maxrss is not: Linux carries the
@@ -125,8 +135,9 @@ def _versus_ort(fpath, cpath, calib, inp, held, tmp, method) -> dict:
     t1 = time.perf_counter()
     _ort_quantize(fpath, calib, inp, peer, method)
     t2 = time.perf_counter()
-    return {"seconds": t1 - t0, "ort_seconds": t2 - t1, "sqnr_db": round(_sqnr(fpath, ours, held), 2),
-            "ort_sqnr_db": round(_sqnr(fpath, peer, held), 2)}
+    (sq, centered), (ort_sq, ort_centered) = _sqnrs(fpath, ours, held), _sqnrs(fpath, peer, held)
+    return {"seconds": t1 - t0, "ort_seconds": t2 - t1, "sqnr_db": sq, "ort_sqnr_db": ort_sq,
+            "centered_sqnr_db": centered, "ort_centered_sqnr_db": ort_centered}
 
 
 def run(quick: bool = False) -> list[dict]:
@@ -213,7 +224,9 @@ def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dic
             row["output_spread"] = float(y.std(axis=0).mean() / max(np.sqrt((y ** 2).mean()), 1e-30))
             mm = minmax.get(name) or _versus_ort(fpath, cpath, calib, inp, held, tmp, "minmax")
             row.update(seconds_minmax=round(mm["seconds"], 2), sqnr_db_minmax=mm["sqnr_db"],
-                       ort_seconds_minmax=round(mm["ort_seconds"], 2), ort_sqnr_db_minmax=mm["ort_sqnr_db"])
+                       ort_seconds_minmax=round(mm["ort_seconds"], 2), ort_sqnr_db_minmax=mm["ort_sqnr_db"],
+                       centered_sqnr_db_minmax=mm["centered_sqnr_db"],
+                       ort_centered_sqnr_db_minmax=mm["ort_centered_sqnr_db"])
             for label, opts in VARIANTS.items():
                 if label == "minmax":
                     continue
@@ -221,7 +234,7 @@ def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dic
                 t0 = time.perf_counter()
                 rep = quantize(fpath, cpath, out, sqnr=False, **opts)
                 row[f"seconds_{label}"] = round(time.perf_counter() - t0, 2)
-                row[f"sqnr_db_{label}"] = round(_sqnr(fpath, out, held), 2)
+                row[f"sqnr_db_{label}"], row[f"centered_sqnr_db_{label}"] = _sqnrs(fpath, out, held)
                 row[f"steps_{label}"] = {k: v.get("seconds") for k, v in rep["steps"].items()}
                 if "selection" in rep["steps"]:
                     row[f"chosen_{label}"] = rep["steps"]["selection"]["chosen"]
@@ -229,7 +242,7 @@ def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dic
             t0 = time.perf_counter()
             _ort_quantize(fpath, calib, inp, out, "entropy")
             row["ort_seconds_entropy"] = round(time.perf_counter() - t0, 2)
-            row["ort_sqnr_db_entropy"] = round(_sqnr(fpath, out, held), 2)
+            row["ort_sqnr_db_entropy"], row["ort_centered_sqnr_db_entropy"] = _sqnrs(fpath, out, held)
             rows.append(row)
     return rows
 
@@ -246,8 +259,16 @@ def format_methods(rows: list[dict]) -> str:
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
         out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
                    f"| {r['output_spread']:.2g} |")
+    out += ["", "| model | edgevio MinMax | edgevio --bias-correction auto | that + AdaRound | ORT MinMax | ORT Entropy "
+                "| bias-correction auto - best ORT |", "|---|---|---|---|---|---|---|"]
+    for r in rows:  # the same models, the output's input-dependent part only
+        best = max(r["ort_centered_sqnr_db_minmax"], r["ort_centered_sqnr_db_entropy"])
+        cells = [f"{r[f'centered_sqnr_db_{v}']} dB" for v in VARIANTS]
+        cells += [f"{r[f'ort_centered_sqnr_db_{m}']} dB" for m in ("minmax", "entropy")]
+        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['centered_sqnr_db_default'] - best:+.2f} dB |")
     n = rows[0] if rows else {}
     out.append("")
+    out.append("second table: SQNR of the output less its mean over the held-out samples (what the input does to it)")
     out.append(f"held-out output SQNR against float ({n.get('heldout_samples')} samples N(0,1), "
                f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets; "
                "output spread: the float output's standard deviation over the held-out samples / its RMS "

@@ -262,7 +262,7 @@ def qdq_testmodel(name: str, workdir, n_calib: int = 64, method: str = "minmax")
     if not q.is_file():
         torch_models.export(name, fp)
         fileio.write_npz(calib, torch_models.calibration(name, n_calib, seed=0))
-        quantize(fp, calib, q, method=method, sqnr=False)
+        quantize(fp, calib, q, method=method, sqnr=False, bias_correction="off")  # fixed numerics: the goldens
     return q
 
 
@@ -402,5 +402,5 @@ def qdq_zoo_model(name: str, workdir, n_calib: int = 32, method: str = "minmax")
         rng = np.random.default_rng(0)
         fileio.write_npz(calib, {k: rng.standard_normal((n_calib,) + v.shape[1:]).astype(np.float32)
                                  for k, v in feeds.items()})
-        quantize(fp, calib, q, method=method, sqnr=False)
+        quantize(fp, calib, q, method=method, sqnr=False, bias_correction="off")  # fixed numerics: the goldens
     return q

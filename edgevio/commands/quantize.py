@@ -16,9 +16,10 @@ from edgevio.commands._common import check_outputs, emit_json, json_option, tabl
 @click.option("--equalization", type=click.Choice(["auto", "on", "off"]), default="off", show_default=True,
               help="Cross-layer equalization of Conv/Gemm pairs (auto: kept when it raises output SQNR on held-back calibration "
                    "samples; off by default: that choice did not carry over to new data on every benchmark model).")
-@click.option("--bias-correction", type=click.Choice(["auto", "on", "off"]), default="off", show_default=True,
-              help="Empirical bias correction of the int8 layers' mean output shift (auto: used when it raises output SQNR on "
-                   "held-back calibration samples).")
+@click.option("--bias-correction", type=click.Choice(["auto", "on", "off"]), default="auto", show_default=True,
+              help="Empirical bias correction of the int8 layers' mean output shift, and of the whole network's mean error "
+                   "at the outputs (auto: used when it raises output SQNR on held-back calibration samples; off: plain "
+                   "--method ranges, as onnxruntime's quantize_static).")
 @click.option("--adaround-iters", type=click.IntRange(min=0), default=0, show_default=True,
               help="AdaRound: learned up/down weight rounding, this many steps per layer (0: round to nearest).")
 @click.option("--batch", type=click.IntRange(min=1), default=64, show_default=True, help="Calibration batch size (bounds memory).")

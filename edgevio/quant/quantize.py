@@ -190,7 +190,7 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
 def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Path, method: str = DEFAULT_METHOD,
              percentile: float = DEFAULT_PERCENTILE, per_tensor: bool = False, batch: int = 64,
              sqnr: bool = True, input_shapes: dict[str, tuple[int, ...]] | None = None, equalization: str = "off",
-             adaround_iters: int = 0, bias_correction: str = "off") -> dict[str, Any]:
+             adaround_iters: int = 0, bias_correction: str = "auto") -> dict[str, Any]:
     """Quantize `model_path` with the calibration set; write the QDQ model atomically; return the report.
     `input_shapes` fixes the dynamic dimensions of the named inputs first (--input-shape)."""
     t0 = time.perf_counter()

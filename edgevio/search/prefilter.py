@@ -36,7 +36,9 @@ def prefilter(model: str, kwargs: dict[str, Any], target: str, workdir: Path, al
     rng = np.random.default_rng(seed)
     fileio.write_npz(workdir / "untrained_calib.npz", {name: rng.standard_normal((calibration_windows, *shape[1:]))
                                                        .astype(np.float32) for name, shape in net.input_spec})
-    quantize(workdir / "untrained.onnx", workdir / "untrained_calib.npz", workdir / "untrained.q.onnx", sqnr=False)
+    # only the int8 graph's operators and memory are judged here: plain ranges, no bias correction's passes
+    quantize(workdir / "untrained.onnx", workdir / "untrained_calib.npz", workdir / "untrained.q.onnx", sqnr=False,
+             bias_correction="off")
     report = check_model(str(workdir / "untrained.q.onnx"), target)
     s, m = report["summary"], report["memory"]
     overs = [r["bytes"] - r["capacity"] for r in m["regions"].values() if r["capacity"]]  # 0 = unbounded
