@@ -247,6 +247,67 @@ def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dic
     return rows
 
 
+def _only_quantized(qmodel, keep) -> "onnx.ModelProto":
+    """The QDQ model with the int8 round trip of each activation tensor t removed unless
+    keep(t) (weights stay int8): what that tensor's own quantization costs the output."""
+    import onnx
+
+    m = onnx.ModelProto()
+    m.CopyFrom(qmodel)
+    inits = {i.name for i in m.graph.initializer}
+    q_of = {n.output[0]: n for n in m.graph.node if n.op_type == "QuantizeLinear" and n.input[0] not in inits}
+    bypass = {n.output[0]: q_of[n.input[0]].input[0] for n in m.graph.node
+              if n.op_type == "DequantizeLinear" and n.input[0] in q_of and not keep(q_of[n.input[0]].input[0])}
+    dropped = {q.output[0] for q in q_of.values() if not keep(q.input[0])}
+    outputs = {o.name for o in m.graph.output}
+    nodes = []
+    for n in m.graph.node:
+        if n.output[0] in dropped or (n.op_type == "DequantizeLinear" and n.input[0] in dropped):
+            continue
+        for i, x in enumerate(n.input):
+            n.input[i] = bypass.get(x, x)
+        nodes.append(n)
+    nodes += [onnx.helper.make_node("Identity", [src], [dq]) for dq, src in bypass.items() if dq in outputs]
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def where_error(name: str, n_cal: int = 1000, n_held: int = 500, top: int = 6, **opts) -> dict:
+    """Where a model's int8 output error comes from: held-out output SQNR of its QDQ model
+    (quantize() with `opts`) with every activation int8, with int8 weights only, and with
+    each activation tensor alone int8 (the `top` costliest)."""
+    import onnx
+
+    from edgevio.quant.quantize import quantize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fpath, cpath, qpath = tmp / f"{name}.onnx", tmp / f"{name}.calib.npz", tmp / f"{name}.q.onnx"
+        inp, shape = _export(name, fpath)
+        fileio.write_npz(cpath, _data(inp, shape, n_cal, 0))
+        held = _data(inp, shape, n_held, 1)
+        quantize(fpath, cpath, qpath, sqnr=False, **opts)
+        qmodel = onnx.load(str(qpath))
+        inits = {i.name for i in qmodel.graph.initializer}
+        acts = [n.input[0] for n in qmodel.graph.node if n.op_type == "QuantizeLinear" and n.input[0] not in inits]
+
+        def score(keep):
+            onnx.save(_only_quantized(qmodel, keep), str(tmp / "part.onnx"))
+            return _sqnr(fpath, tmp / "part.onnx", held)
+        alone = sorted((score(lambda t, a=a: t == a), a) for a in acts)
+        return {"model": name, "options": opts, "all": _sqnr(fpath, qpath, held), "weights_only": score(lambda t: False),
+                "inputs_only": score(lambda t: t == inp), "alone": alone[:top], "activations": len(acts)}
+
+
+def format_where(r: dict) -> str:
+    out = [f"{r['model']} ({', '.join(f'{k}={v}' for k, v in r['options'].items()) or 'defaults'}): held-out output SQNR "
+           f"{r['all']:.2f} dB with all {r['activations']} activation tensors int8; int8 weights only {r['weights_only']:.2f} dB; "
+           f"weights and the model input {r['inputs_only']:.2f} dB", "weights and one activation tensor int8, the costliest:"]
+    out += [f"  {sq:8.2f} dB  {t}" for sq, t in r["alone"]]
+    return "\n".join(out)
+
+
 def format_methods(rows: list[dict]) -> str:
     out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that + AdaRound | ORT MinMax | ORT Entropy "
            "| bias-correction auto - best ORT | it chose | output spread |",
@@ -334,7 +395,11 @@ def format_rows(rows: list[dict]) -> str:
 
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
-    if "--methods" in sys.argv:
+    if "--where" in sys.argv:  # python -m bench.quant_bench --where MODEL [--bias-correction-off]
+        model = sys.argv[sys.argv.index("--where") + 1]
+        opts = {"bias_correction": "off"} if "--bias-correction-off" in sys.argv else {}
+        print(format_where(where_error(model, *((300, 100) if quick else (1000, 500)), **opts)))
+    elif "--methods" in sys.argv:
         print(format_methods(run_methods(quick)))
     else:
         rows = run(quick)
