@@ -46,7 +46,17 @@ def _table_rows(out: str, header: str) -> list[str]:
     if not any(ln.startswith(header) for ln in lines):
         return []
     start = next(i for i, ln in enumerate(lines) if ln.startswith(header)) + 1
-    return [ln for ln in lines[start:] if ln and not ln.startswith(("(", "output ", "estimated", "weights", "  ", "left in"))]
+    rows = []
+    for ln in lines[start:]:
+        if ln.startswith(STEP_SUMMARIES):  # quantize's methods after its table
+            break
+        if ln and not ln.startswith(("(", "output ", "estimated", "weights", "  ", "left in")):
+            rows.append(ln)
+    return rows
+
+
+STEP_SUMMARIES = ("held-back output", "bias correction:", "output bias correction", "equalization:", "AdaRound:",
+                  "range per tensor")
 
 
 def test_top_and_quiet_shorten_the_tables(dynamic):
@@ -63,6 +73,8 @@ def test_top_and_quiet_shorten_the_tables(dynamic):
     assert sorted(sqnr.values())[:3] == sorted(sqnr[k] for k in kept)  # the three of lowest SQNR
     assert f"({len(rows) - 3} of {len(rows)} layers not shown; these are the 3 of lowest SQNR)" in top3
     assert "output y: SQNR" in quiet
+    # the step's summary, not its layers
+    assert "bias correction: kept on" in quiet and "before -> after" not in quiet and "before -> after" in full
     code, full = run_cli("check", d / "q.onnx")
     code2, top2 = run_cli("check", d / "q.onnx", "--top", "2")
     codeq, quiet = run_cli("check", d / "q.onnx", "--quiet")

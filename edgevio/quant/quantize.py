@@ -327,8 +327,9 @@ def _db(v) -> str:
     return "inf" if v in (None, float("inf")) else f"{v:.1f}"
 
 
-def format_steps(steps: dict[str, Any]) -> list[str]:
-    """What equalization, the held-back selection, AdaRound and bias correction did, and their time."""
+def format_steps(steps: dict[str, Any], per_layer: bool = True) -> list[str]:
+    """What equalization, the held-back selection, AdaRound and bias correction did, and their
+    time; per_layer=False: one line per step, without its pairs and layers."""
     lines = []
     rm = steps.get("range_methods")
     if rm is not None:
@@ -339,7 +340,7 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
         done = [p for p in eq["pairs"] if p.get("rescaled")]
         lines.append(f"equalization: {len(done)}/{len(eq['pairs'])} pairs rescaled, "
                      f"{'kept' if eq.get('kept') else 'not kept'} ({eq['seconds']:.1f} s)")
-        for p in done:
+        for p in done if per_layer else []:
             lines.append(f"  {p['first'][:34]} -> {p['second'][:34]}: channel range ratio "
                          f"{p['channel_range_ratio_before']:.1f} -> {p['channel_range_ratio_after']:.1f}, "
                          f"predicted noise {p['predicted_noise_db']:+.1f} dB")
@@ -354,9 +355,9 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
         if st is None:
             continue
         kept = [k for k, v in st["layers"].items() if v.get("kept")]
-        lines.append(f"{title}: kept on {len(kept)}/{len(st['layers'])} layers ({st['seconds']:.1f} s); "
-                     "layer SQNR dB on held-back samples, before -> after:")
-        for k, v in st["layers"].items():
+        lines.append(f"{title}: kept on {len(kept)}/{len(st['layers'])} layers ({st['seconds']:.1f} s)"
+                     + ("; layer SQNR dB on held-back samples, before -> after:" if per_layer else ""))
+        for k, v in st["layers"].items() if per_layer else []:
             if "sqnr_before_db" in v:
                 lines.append(f"  {k[:40]:40s} {_db(v['sqnr_before_db']):>6s} -> {_db(v['sqnr_after_db']):>6s}"
                              f"{'' if v['kept'] else ' (not kept)'}  {v['seconds']:.2f} s")
@@ -365,7 +366,7 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
 
 def format_report(r: dict[str, Any], top: int | None = None) -> str:
     """The summary and the per-layer table: every layer, or (top=N) the N of lowest SQNR in
-    graph order, or (top=0) none."""
+    graph order, or (top=0) none; the methods' per-layer lines only with every layer."""
     lines = [f"{r['model']} -> {r['output']}: {r['quantized_nodes']}/{r['nodes']} nodes int8, method {r['method']}, "
              f"{r['weights']} weights, {r['calibration_samples']} calibration samples"]
     p = r["prepare"]
@@ -389,7 +390,7 @@ def format_report(r: dict[str, Any], top: int | None = None) -> str:
     if len(shown) < len(layers):
         lines.append(f"({len(layers) - len(shown)} of {len(layers)} layers not shown"
                      + (f"; these are the {len(shown)} of lowest SQNR" if shown else "") + ")")
-    lines += format_steps(r.get("steps", {}))
+    lines += format_steps(r.get("steps", {}), per_layer=top is None)  # --top / --quiet: the steps' summaries only
     for name, v in r["output_sqnr_db"].items():
         lines.append(f"output {name}: SQNR {v:.1f} dB" if v is not None else f"output {name}: float (not quantized)")
     if r["float_nodes"]:
