@@ -204,6 +204,11 @@ class LazyNpyMember:
         return self.shape[0] if self.shape else 1
 
     def __getitem__(self, key):
+        if isinstance(key, (int, np.integer)) and self.shape:  # one row, read alone (not a view of the whole array)
+            i = int(key) + (self.shape[0] if key < 0 else 0)
+            if not 0 <= i < self.shape[0]:
+                raise IndexError(f"index {int(key)} is out of bounds for {self.shape[0]} rows")
+            return self[i:i + 1][0].copy()
         if not isinstance(key, slice) or key.step not in (None, 1) or not self.shape:
             return self.read()[key]
         start, stop, _ = key.indices(self.shape[0])
