@@ -28,7 +28,7 @@ VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
     "default_out8": {"bias_correction": "auto", "output_bits": 8},  # the others: int16 outputs (default)
-    "default+adaround": {"adaround_iters": 200},
+    "default+adaround": {"bias_correction": "auto", "adaround_iters": 200},
 }
 HELD_OUT_SEED = 1000  # edgevio.demo's
 N_HELD_SEQUENCES = 4

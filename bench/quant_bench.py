@@ -36,7 +36,7 @@ VARIANTS = {
     "minmax": {"equalization": "off", "bias_correction": "off"},
     "default": {"bias_correction": "auto"},
     "default_out8": {"bias_correction": "auto", "output_bits": 8},
-    "default+adaround": {"adaround_iters": ADAROUND_ITERS},
+    "default+adaround": {"bias_correction": "auto", "adaround_iters": ADAROUND_ITERS},
 }
 
 
@@ -87,12 +87,20 @@ def sqnr_db(ref: np.ndarray, est: np.ndarray) -> float:
 
 
 def _sqnr(float_path, q_path, data) -> float:
+    return _sqnrs(float_path, q_path, data)[0]
+
+
+def _sqnrs(float_path, q_path, data) -> tuple[float, float]:
+    """Held-out output SQNR (dB) of the int8 model against float, and that of the output's
+    input-dependent part: signal the float output less its mean over the samples (per
+    element), noise the same. Where the output is nearly a constant the first scores only
+    how well int8 reproduces that constant; the second, what the input does to it."""
     from edgevio.infer import run_onnxruntime
 
     f = run_onnxruntime(float_path, data)
     q = run_onnxruntime(q_path, data)
     k = next(iter(f))
-    return sqnr_db(f[k], q[k])
+    return round(sqnr_db(f[k], q[k]), 2), round(sqnr_db(f[k] - f[k].mean(axis=0), q[k] - f[k].mean(axis=0)), 2)
 
 
 # The child's own peak: VmHWM of its address space. (ru_maxrss is not: Linux carries the
@@ -116,13 +124,34 @@ def _peak_rss_kib(fpath, calib, out) -> int:
     return int(res.stdout.strip().splitlines()[-1])
 
 
+def _sizes(quick: bool) -> tuple[int, int]:
+    """Calibration and held-out samples of both tables (the same, so they share MinMax)."""
+    return (300, 100) if quick else (1000, 500)
+
+
+def _versus_ort(fpath, cpath, calib, inp, held, tmp, method) -> dict:
+    """edgevio's plain `method` (no equalization, no bias correction: the same work as the
+    peer) and quantize_static's, from the same calibration set: seconds and held-out SQNR."""
+    from edgevio.quant.quantize import quantize
+
+    ours, peer = tmp / f"{fpath.stem}.{method}.q.onnx", tmp / f"{fpath.stem}.{method}.ort.q.onnx"
+    t0 = time.perf_counter()
+    quantize(fpath, cpath, ours, method=method, sqnr=False, equalization="off", bias_correction="off")
+    t1 = time.perf_counter()
+    _ort_quantize(fpath, calib, inp, peer, method)
+    t2 = time.perf_counter()
+    (sq, centered), (ort_sq, ort_centered) = _sqnrs(fpath, ours, held), _sqnrs(fpath, peer, held)
+    return {"seconds": t1 - t0, "ort_seconds": t2 - t1, "sqnr_db": sq, "ort_sqnr_db": ort_sq,
+            "centered_sqnr_db": centered, "ort_centered_sqnr_db": ort_centered}
+
+
 def run(quick: bool = False) -> list[dict]:
     from edgevio.lower.from_qdq import lower_qdq
     from edgevio.quant.quantize import quantize
     from edgevio.refint.interpreter import Session, quantize_inputs
 
     rows = []
-    n_cal = 300 if quick else 1000
+    n_cal, n_held = _sizes(quick)
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in MODELS:
@@ -131,20 +160,16 @@ def run(quick: bool = False) -> list[dict]:
             calib = _data(inp, shape, n_cal, 0)
             cpath = tmp / f"{name}.calib.npz"
             fileio.write_npz(cpath, calib)
-            held = _data(inp, shape, 500, 1)
-            row = {"model": name, "calibration_samples": n_cal}
+            held = _data(inp, shape, n_held, 1)
+            row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
             for method in ("minmax", "percentile"):
-                t0 = time.perf_counter()
-                quantize(fpath, cpath, tmp / f"{name}.{method}.q.onnx", method=method, sqnr=False,
-                         equalization="off", bias_correction="off")  # the same work as the peer
-                ours = time.perf_counter() - t0
-                t0 = time.perf_counter()
-                _ort_quantize(fpath, calib, inp, tmp / f"{name}.{method}.ort.q.onnx", method)
-                peer = time.perf_counter() - t0
-                row[f"quantize_s_{method}"] = round(ours, 3)
-                row[f"ort_quantize_s_{method}"] = round(peer, 3)
-                row[f"sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.q.onnx", held), 2)
-                row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, tmp / f"{name}.{method}.ort.q.onnx", held), 2)
+                r = _versus_ort(fpath, cpath, calib, inp, held, tmp, method)
+                if method == "minmax":
+                    row["minmax_versus_ort"] = r  # the issue-13 table's MinMax cells
+                row[f"quantize_s_{method}"] = round(r["seconds"], 3)
+                row[f"ort_quantize_s_{method}"] = round(r["ort_seconds"], 3)
+                row[f"sqnr_db_{method}"] = r["sqnr_db"]
+                row[f"ort_sqnr_db_{method}"] = r["ort_sqnr_db"]
             t0 = time.perf_counter()
             quantize(fpath, cpath, tmp / f"{name}.q.onnx", method="mse", equalization="off",
                      bias_correction="off")  # mse, with the SQNR report
@@ -194,16 +219,19 @@ def output_caps(float_path, calib, held) -> dict[str, float]:
                                    (16, qparams16_from_range(lo, hi), (-32768, 32767))):
         q = np.clip(np.rint(r / qp.scale) + qp.zero_point, qmin, qmax)
         d = (q - qp.zero_point) * qp.scale - r
-        out[f"cap_db_int{bits}"] = round(float(10 * np.log10((r ** 2).sum() / max((d ** 2).sum(), 1e-30))), 2)
+        out[f"cap_db_int{bits}"] = round(sqnr_db(r, d + r), 2)
     return out
 
 
-def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
+def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dict] | None = None) -> list[dict]:
     """Issue 13: per model, held-out output SQNR and quantize seconds of edgevio's variants
-    and of quantize_static MinMax / Entropy, all from the same calibration set."""
+    and of quantize_static MinMax / Entropy, all from the same calibration set. `minmax`:
+    model -> run()'s `minmax_versus_ort` (same sizes, seeds and work), not measured again."""
+    from edgevio.infer import run_onnxruntime
     from edgevio.quant.quantize import quantize
 
-    n_cal, n_held = (256, 100) if quick else (1000, 500)
+    n_cal, n_held = _sizes(quick)
+    minmax = minmax or {}
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
@@ -216,29 +244,101 @@ def run_methods(quick: bool = False, models=METHOD_MODELS) -> list[dict]:
             held = _data(inp, shape, n_held, 1)
             row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held,
                    **output_caps(fpath, calib, held)}
+            ref = run_onnxruntime(fpath, held)
+            y = next(iter(ref.values())).astype(np.float64)
+            # how much of the output the input moves: near 0, SQNR scores only a constant's offset
+            row["output_spread"] = float(y.std(axis=0).mean() / max(np.sqrt((y ** 2).mean()), 1e-30))
+            mm = minmax.get(name) or _versus_ort(fpath, cpath, calib, inp, held, tmp, "minmax")
+            row.update(seconds_minmax=round(mm["seconds"], 2), sqnr_db_minmax=mm["sqnr_db"],
+                       ort_seconds_minmax=round(mm["ort_seconds"], 2), ort_sqnr_db_minmax=mm["ort_sqnr_db"],
+                       centered_sqnr_db_minmax=mm["centered_sqnr_db"],
+                       ort_centered_sqnr_db_minmax=mm["ort_centered_sqnr_db"])
             for label, opts in VARIANTS.items():
+                if label == "minmax":
+                    continue
                 out = tmp / f"{name}.{label}.q.onnx"
                 t0 = time.perf_counter()
                 rep = quantize(fpath, cpath, out, sqnr=False, **opts)
                 row[f"seconds_{label}"] = round(time.perf_counter() - t0, 2)
-                row[f"sqnr_db_{label}"] = round(_sqnr(fpath, out, held), 2)
+                row[f"sqnr_db_{label}"], row[f"centered_sqnr_db_{label}"] = _sqnrs(fpath, out, held)
                 row[f"steps_{label}"] = {k: v.get("seconds") for k, v in rep["steps"].items()}
                 if "selection" in rep["steps"]:
                     row[f"chosen_{label}"] = rep["steps"]["selection"]["chosen"]
-            for method in ("minmax", "entropy"):
-                out = tmp / f"{name}.ort.{method}.q.onnx"
-                t0 = time.perf_counter()
-                _ort_quantize(fpath, calib, inp, out, method)
-                row[f"ort_seconds_{method}"] = round(time.perf_counter() - t0, 2)
-                row[f"ort_sqnr_db_{method}"] = round(_sqnr(fpath, out, held), 2)
+            out = tmp / f"{name}.ort.entropy.q.onnx"
+            t0 = time.perf_counter()
+            _ort_quantize(fpath, calib, inp, out, "entropy")
+            row["ort_seconds_entropy"] = round(time.perf_counter() - t0, 2)
+            row["ort_sqnr_db_entropy"], row["ort_centered_sqnr_db_entropy"] = _sqnrs(fpath, out, held)
             rows.append(row)
     return rows
 
 
+def _only_quantized(qmodel, keep) -> "onnx.ModelProto":
+    """The QDQ model with the int8 round trip of each activation tensor t removed unless
+    keep(t) (weights stay int8): what that tensor's own quantization costs the output."""
+    import onnx
+
+    m = onnx.ModelProto()
+    m.CopyFrom(qmodel)
+    inits = {i.name for i in m.graph.initializer}
+    q_of = {n.output[0]: n for n in m.graph.node if n.op_type == "QuantizeLinear" and n.input[0] not in inits}
+    bypass = {n.output[0]: q_of[n.input[0]].input[0] for n in m.graph.node
+              if n.op_type == "DequantizeLinear" and n.input[0] in q_of and not keep(q_of[n.input[0]].input[0])}
+    dropped = {q.output[0] for q in q_of.values() if not keep(q.input[0])}
+    outputs = {o.name for o in m.graph.output}
+    nodes = []
+    for n in m.graph.node:
+        if n.output[0] in dropped or (n.op_type == "DequantizeLinear" and n.input[0] in dropped):
+            continue
+        for i, x in enumerate(n.input):
+            n.input[i] = bypass.get(x, x)
+        nodes.append(n)
+    nodes += [onnx.helper.make_node("Identity", [src], [dq]) for dq, src in bypass.items() if dq in outputs]
+    del m.graph.node[:]
+    m.graph.node.extend(nodes)
+    return m
+
+
+def where_error(name: str, n_cal: int = 1000, n_held: int = 500, top: int = 6, **opts) -> dict:
+    """Where a model's int8 output error comes from: held-out output SQNR of its QDQ model
+    (quantize() with `opts`) with every activation int8, with int8 weights only, and with
+    each activation tensor alone int8 (the `top` costliest)."""
+    import onnx
+
+    from edgevio.quant.quantize import quantize
+
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fpath, cpath, qpath = tmp / f"{name}.onnx", tmp / f"{name}.calib.npz", tmp / f"{name}.q.onnx"
+        inp, shape = _export(name, fpath)
+        fileio.write_npz(cpath, _data(inp, shape, n_cal, 0))
+        held = _data(inp, shape, n_held, 1)
+        quantize(fpath, cpath, qpath, sqnr=False, **opts)
+        qmodel = onnx.load(str(qpath))
+        inits = {i.name for i in qmodel.graph.initializer}
+        acts = [n.input[0] for n in qmodel.graph.node if n.op_type == "QuantizeLinear" and n.input[0] not in inits]
+
+        def score(keep):
+            onnx.save(_only_quantized(qmodel, keep), str(tmp / "part.onnx"))
+            return _sqnr(fpath, tmp / "part.onnx", held)
+        alone = sorted((score(lambda t, a=a: t == a), a) for a in acts)
+        return {"model": name, "options": opts, "all": _sqnr(fpath, qpath, held), "weights_only": score(lambda t: False),
+                "inputs_only": score(lambda t: t == inp), "alone": alone[:top], "activations": len(acts)}
+
+
+def format_where(r: dict) -> str:
+    out = [f"{r['model']} ({', '.join(f'{k}={v}' for k, v in r['options'].items()) or 'defaults'}): held-out output SQNR "
+           f"{r['all']:.2f} dB with all {r['activations']} activation tensors int8; int8 weights only {r['weights_only']:.2f} dB; "
+           f"weights and the model input {r['inputs_only']:.2f} dB", "weights and one activation tensor int8, the costliest:"]
+    out += [f"  {sq:8.2f} dB  {t}" for sq, t in r["alone"]]
+    return "\n".join(out)
+
+
 def format_methods(rows: list[dict]) -> str:
     out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
-           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose | output alone int8 / int16 |",
-           "|---|---|---|---|---|---|---|---|---|---|"]
+           "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose | output alone int8 / int16 "
+           "| output spread |",
+           "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in rows:
         best = max(r["ort_sqnr_db_minmax"], r["ort_sqnr_db_entropy"])
         chosen = r.get("chosen_default") or {}
@@ -246,12 +346,22 @@ def format_methods(rows: list[dict]) -> str:
         cells = [f"{r[f'sqnr_db_{v}']} dB ({r[f'seconds_{v}']} s)" for v in VARIANTS]
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
         out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
-                   f"| {r['cap_db_int8']} / {r['cap_db_int16']} dB |")
+                   f"| {r['cap_db_int8']} / {r['cap_db_int16']} dB | {r['output_spread']:.2g} |")
+    out += ["", "| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
+                "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT |", "|---|---|---|---|---|---|---|---|"]
+    for r in rows:  # the same models, the output's input-dependent part only
+        best = max(r["ort_centered_sqnr_db_minmax"], r["ort_centered_sqnr_db_entropy"])
+        cells = [f"{r[f'centered_sqnr_db_{v}']} dB" for v in VARIANTS]
+        cells += [f"{r[f'ort_centered_sqnr_db_{m}']} dB" for m in ("minmax", "entropy")]
+        out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['centered_sqnr_db_default'] - best:+.2f} dB |")
     n = rows[0] if rows else {}
     out.append("")
+    out.append("second table: SQNR of the output less its mean over the held-out samples (what the input does to it)")
     out.append(f"held-out output SQNR against float ({n.get('heldout_samples')} samples N(0,1), "
                f"{n.get('calibration_samples')} calibration samples shared by all), quantize wall seconds in brackets; "
-               "output alone: the float model with only its output tensor quantized (calibration min/max)")
+               "output alone: the float model with only its output tensor quantized (calibration min/max); "
+               "output spread: the float output's standard deviation over the held-out samples / its RMS "
+               "(near 0: the output is nearly a constant, and SQNR scores only that constant's offset)")
     return "\n".join(out)
 
 
@@ -313,10 +423,16 @@ def format_rows(rows: list[dict]) -> str:
 
 if __name__ == "__main__":
     quick = "--quick" in sys.argv
-    if "--methods" in sys.argv:
+    if "--where" in sys.argv:  # python -m bench.quant_bench --where MODEL [--bias-correction-off]
+        model = sys.argv[sys.argv.index("--where") + 1]
+        opts = {"bias_correction": "off"} if "--bias-correction-off" in sys.argv else {}
+        print(format_where(where_error(model, *((300, 100) if quick else (1000, 500)), **opts)))
+    elif "--methods" in sys.argv:
         picked = sys.argv[sys.argv.index("--models") + 1].split(",") if "--models" in sys.argv else METHOD_MODELS
         print(format_methods(run_methods(quick, tuple(picked))))
     else:
-        print(format_rows(run(quick)))
+        rows = run(quick)
+        print(format_rows(rows))
         print()
-        print(format_methods(run_methods(quick)))
+        print(format_methods(run_methods(quick, minmax={r["model"]: r["minmax_versus_ort"] for r in rows
+                                                        if "minmax_versus_ort" in r})))

@@ -192,6 +192,10 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
     if bias_correction:
         biases, _ = _corrected_biases(model, carried, qparams, consts, per_tensor, fit_d, len(fit), shapes, batch)
         consts = {**consts, **biases}
+        heads, _ = biascorr.correct_outputs(
+            model, carried, consts, lambda c: qdq.build_qdq_model(model, carried, qparams, c, per_tensor, wide=wide),
+            fit_d, batch)
+        consts = {**consts, **heads}
     qmodel = qdq.build_qdq_model(model, carried, qparams, consts, per_tensor, wide=wide)
     outs = [o.name for o in model.graph.output if o.name in tensors]
     sq = measure_sqnr(model, qmodel, outs, val_d, batch)
@@ -201,7 +205,7 @@ def heldback_sqnr(model: onnx.ModelProto, calib, n: int, method: str, percentile
 def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Path, method: str = DEFAULT_METHOD,
              percentile: float = DEFAULT_PERCENTILE, per_tensor: bool = False, batch: int = 64,
              sqnr: bool = True, input_shapes: dict[str, tuple[int, ...]] | None = None, equalization: str = "off",
-             adaround_iters: int = 0, bias_correction: str = "off",
+             adaround_iters: int = 0, bias_correction: str = "auto",
              output_bits: int = DEFAULT_OUTPUT_BITS) -> dict[str, Any]:
     """Quantize `model_path` with the calibration set; write the QDQ model atomically; return the report.
     `input_shapes` fixes the dynamic dimensions of the named inputs first (--input-shape);
@@ -288,6 +292,14 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
             biases, recs = biascorr.correct_biases(wl, inputs, consts, per_tensor, fixed)
             weight_consts = {**consts, **biases}
             steps["bias_correction"] = {"seconds": round(time.perf_counter() - t1, 3), "layers": recs}
+    if use_bc:  # then the mean error the whole int8 network leaves at each output it can reach
+        t1 = time.perf_counter()
+        heads, recs = biascorr.correct_outputs(
+            prepared, carried, weight_consts,
+            lambda c: qdq.build_qdq_model(prepared, carried, qparams, c, per_tensor, fixed, wide),
+            layers.spaced_subset(calib, n, HELDBACK_SAMPLES), batch)
+        weight_consts = {**weight_consts, **heads}
+        steps["output_bias_correction"] = {"seconds": round(time.perf_counter() - t1, 3), "layers": recs}
     qmodel = qdq.build_qdq_model(prepared, carried, qparams, weight_consts, per_tensor, fixed, wide)
     try:
         onnx.checker.check_model(qmodel)
@@ -339,8 +351,9 @@ def _db(v) -> str:
     return "inf" if v in (None, float("inf")) else f"{v:.1f}"
 
 
-def format_steps(steps: dict[str, Any]) -> list[str]:
-    """What equalization, the held-back selection, AdaRound and bias correction did, and their time."""
+def format_steps(steps: dict[str, Any], per_layer: bool = True) -> list[str]:
+    """What equalization, the held-back selection, AdaRound and bias correction did, and their
+    time; per_layer=False: one line per step, without its pairs and layers."""
     lines = []
     rm = steps.get("range_methods")
     if rm is not None:
@@ -351,7 +364,7 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
         done = [p for p in eq["pairs"] if p.get("rescaled")]
         lines.append(f"equalization: {len(done)}/{len(eq['pairs'])} pairs rescaled, "
                      f"{'kept' if eq.get('kept') else 'not kept'} ({eq['seconds']:.1f} s)")
-        for p in done:
+        for p in done if per_layer else []:
             lines.append(f"  {p['first'][:34]} -> {p['second'][:34]}: channel range ratio "
                          f"{p['channel_range_ratio_before']:.1f} -> {p['channel_range_ratio_after']:.1f}, "
                          f"predicted noise {p['predicted_noise_db']:+.1f} dB")
@@ -360,14 +373,15 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
         tried = ", ".join(f"eq {'on' if t['equalization'] else 'off'}/bc {'on' if t['bias_correction'] else 'off'} "
                           f"{_db(t['heldback_sqnr_db'])}" for t in sel["trials"])
         lines.append(f"held-back output SQNR dB: {tried} ({sel['seconds']:.1f} s)")
-    for key, title in (("adaround", "AdaRound"), ("bias_correction", "bias correction")):
+    for key, title in (("adaround", "AdaRound"), ("bias_correction", "bias correction"),
+                       ("output_bias_correction", "output bias correction (whole network's mean error)")):
         st = steps.get(key)
         if st is None:
             continue
         kept = [k for k, v in st["layers"].items() if v.get("kept")]
-        lines.append(f"{title}: kept on {len(kept)}/{len(st['layers'])} layers ({st['seconds']:.1f} s); "
-                     "layer SQNR dB on held-back samples, before -> after:")
-        for k, v in st["layers"].items():
+        lines.append(f"{title}: kept on {len(kept)}/{len(st['layers'])} layers ({st['seconds']:.1f} s)"
+                     + ("; layer SQNR dB on held-back samples, before -> after:" if per_layer else ""))
+        for k, v in st["layers"].items() if per_layer else []:
             if "sqnr_before_db" in v:
                 lines.append(f"  {k[:40]:40s} {_db(v['sqnr_before_db']):>6s} -> {_db(v['sqnr_after_db']):>6s}"
                              f"{'' if v['kept'] else ' (not kept)'}  {v['seconds']:.2f} s")
@@ -376,7 +390,7 @@ def format_steps(steps: dict[str, Any]) -> list[str]:
 
 def format_report(r: dict[str, Any], top: int | None = None) -> str:
     """The summary and the per-layer table: every layer, or (top=N) the N of lowest SQNR in
-    graph order, or (top=0) none."""
+    graph order, or (top=0) none; the methods' per-layer lines only with every layer."""
     lines = [f"{r['model']} -> {r['output']}: {r['quantized_nodes']}/{r['nodes']} nodes int8, method {r['method']}, "
              f"{r['weights']} weights, {r['calibration_samples']} calibration samples"]
     p = r["prepare"]
@@ -400,7 +414,7 @@ def format_report(r: dict[str, Any], top: int | None = None) -> str:
     if len(shown) < len(layers):
         lines.append(f"({len(layers) - len(shown)} of {len(layers)} layers not shown"
                      + (f"; these are the {len(shown)} of lowest SQNR" if shown else "") + ")")
-    lines += format_steps(r.get("steps", {}))
+    lines += format_steps(r.get("steps", {}), per_layer=top is None)  # --top / --quiet: the steps' summaries only
     wide = set(r.get("int16_outputs", []))
     for name, v in r["output_sqnr_db"].items():
         bits = " (int16)" if name in wide else ""
