@@ -55,9 +55,11 @@ def _step_binder(prog: Program, step: Step):
     biased_out)` -> (run, y_shape): run(x, out) writes the step's result for an input of
     x_shape into `out` (a contiguous int8 array of y_shape), reading x and writing y in the
     biased form (see kernels.fc_runner) when asked; None where it has no such path. Else None."""
+    if prog.tensors[step.outputs[0]].dtype != "int8":  # int16 outputs: the generic kernels
+        return None
     c = {role: prog.consts[key] for role, key in step.consts.items()}
     params, rounding = step.params, prog.rounding
-    if step.op == "fc" and prog.tensors[step.outputs[0]].dtype == "int8":
+    if step.op == "fc":
         def bind_fc(x_shape, budget, biased_in=False, biased_out=False):
             plan = K.fc_plan(c["weight"], c["bias"], c["multiplier"], c["shift"], params, rounding,
                              biased_input=biased_in)
