@@ -36,9 +36,10 @@ def prefilter(model: str, kwargs: dict[str, Any], target: str, workdir: Path, al
     rng = np.random.default_rng(seed)
     fileio.write_npz(workdir / "untrained_calib.npz", {name: rng.standard_normal((calibration_windows, *shape[1:]))
                                                        .astype(np.float32) for name, shape in net.input_spec})
-    # only the int8 graph's operators and memory are judged here: plain ranges, no bias correction's passes
+    # only the int8 graph's operators and memory are judged here: plain ranges, no bias correction's passes;
+    # int8 outputs, as scoring quantizes: the all-NPU deployment (an int16 output head is a CPU step)
     quantize(workdir / "untrained.onnx", workdir / "untrained_calib.npz", workdir / "untrained.q.onnx", sqnr=False,
-             bias_correction="off")
+             bias_correction="off", output_bits=8)
     report = check_model(str(workdir / "untrained.q.onnx"), target)
     s, m = report["summary"], report["memory"]
     overs = [r["bytes"] - r["capacity"] for r in m["regions"].values() if r["capacity"]]  # 0 = unbounded

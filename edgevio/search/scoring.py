@@ -34,7 +34,8 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     scaler = json.loads(meta["edgevio.input_scaler"])
     mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
     fileio.write_npz(workdir / "calib.npz", {"window": ((calib_windows - mean) / scale).astype(np.float32)})
-    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False)
+    # int8 outputs: the model the pre-filter checked (all on the NPU), not an int16 output head on the CPU
+    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False, output_bits=8)
     predict_raw = reference_predictor(workdir / "model.q.onnx")
     return predict_raw, composer_from_metadata(meta), mean, scale
 

@@ -196,7 +196,7 @@ def deployment(ckpt_path: str | Path, work: Path, calib: np.ndarray) -> dict[str
     export(ckpt_path, f)
     rewrite_file(f, rw)  # the softmax model's attention MatMuls need it; the CSA model passes through
     fileio.write_npz(cal, {"window": calib})
-    quantize(rw, cal, q, sqnr=False)
+    quantize(rw, cal, q, sqnr=False, output_bits=8)  # the all-int8 deployment: its NPU share compares the attention forms
     s = check_model(str(q), "stm32n6-npu")["summary"]
     return {k: s[k] for k in ("macs", "npu_mac_share", "npu_steps", "steps", "estimated_us", "unlowered_steps")}
 
