@@ -34,8 +34,10 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     scaler = json.loads(meta["edgevio.input_scaler"])
     mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
     fileio.write_npz(workdir / "calib.npz", {"window": ((calib_windows - mean) / scale).astype(np.float32)})
-    # int8 outputs: the model the pre-filter checked (all on the NPU), not an int16 output head on the CPU
-    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False, output_bits=8)
+    # as the pre-filter: int8 outputs (the model it checked, all on the NPU, not an int16 output head on the
+    # CPU) and plain ranges (bias correction's passes would cost every trial seconds; they rank models alike)
+    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False,
+             bias_correction="off", output_bits=8)
     predict_raw = reference_predictor(workdir / "model.q.onnx")
     return predict_raw, composer_from_metadata(meta), mean, scale
 
