@@ -1,0 +1,94 @@
+"""Review of the int16-output change (issue 13): reproductions that fail today.
+
+1. verify's localization of a mismatching int16 step (edgevio/verify.py localize) indexes
+   the step's bytes as if they were elements: a mismatch in the upper half of the bytes
+   raises ValueError out of np.unravel_index (a traceback instead of exit 1), a lower one
+   reports a wrong index and byte values instead of the int16 values.
+2. check (partial lowering) refuses a model whose int16 output is written by a node edgevio
+   cannot lower (it becomes an opaque cpu step): exit 2, where --output-bits 8 reports the
+   cpu step and exits 0 (from_qdq.py check_dtypes after _outputs does not exempt "cpu").
+3. check on a target with no NPU (cortex-m55) gives int16 steps the reason "the Neural-ART
+   takes int8 activations only" (check.py place tests dtype before the target's table).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import re
+
+import numpy as np
+import onnx
+import pytest
+from click.testing import CliRunner
+from onnx import TensorProto, helper, numpy_helper
+
+from edgevio import fileio, testmodels
+from edgevio.cli import cli
+from edgevio.commands.compile import compile_model
+from edgevio.quant.quantize import quantize
+from edgevio.verify import verify_build
+
+pytest.importorskip("torch")
+
+
+@pytest.fixture(scope="module")
+def mlp16(tmp_path_factory):
+    root = tmp_path_factory.mktemp("mlp16")
+    testmodels.export("mlp", root / "mlp.onnx")
+    fileio.write_npz(root / "c.npz", testmodels.calibration("mlp", 64))
+    quantize(root / "mlp.onnx", root / "c.npz", root / "mlp.q.onnx", output_bits=16, sqnr=False)
+    return root / "mlp.q.onnx"
+
+
+def _tampered_build(q, out, channel):
+    """A host build whose last fc (int16 output, 7 values) has one bias changed in weights.c."""
+    compile_model(q, "host", out, n_vectors=4, seed=1)
+    w = (out / "weights.c").read_text()
+    m = re.search(r"Gemm_bias\[7\] EV_WEIGHTS = \{\s*([^}]*)\}", w)
+    vals = [int(v) for v in m.group(1).split(",")]
+    vals[channel] += 3_000_000
+    w = w[:m.start(1)] + ", ".join(map(str, vals)) + "\n" + w[m.end(1):]
+    (out / "weights.c").write_text(w)
+    j = json.loads((out / "build.json").read_text())
+    j["sources_sha256"]["weights.c"] = hashlib.sha256(w.encode()).hexdigest()
+    (out / "build.json").write_text(json.dumps(j))
+    return out
+
+
+@pytest.mark.parametrize("channel", [6, 1])
+def test_localize_reports_int16_elements(mlp16, tmp_path, channel):
+    r = verify_build(_tampered_build(mlp16, tmp_path / "b", channel), sim="host")  # channel 6: ValueError today
+    assert r["bytes_differing"] > 0
+    where = r["first_mismatch"]
+    assert where["op"] == "fc" and where["index"] == [0, channel], where  # channel 1: [0, 2] today (a byte index)
+    assert abs(where["firmware"] - where["reference"]) > 127, where  # int16 values, not bytes
+
+
+def _gemm_alpha(tmp_path):
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((6, 4)).astype(np.float32), "W")
+    g = helper.make_graph([helper.make_node("Gemm", ["x", "W"], ["y"], alpha=2.0)], "g",
+                          [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 6])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4])], [w])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, tmp_path / "g.onnx")
+    fileio.write_npz(tmp_path / "g.npz", {"x": rng.standard_normal((32, 6)).astype(np.float32)})
+    return tmp_path / "g.onnx", tmp_path / "g.npz"
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_check_reports_an_unlowerable_output_producer_as_a_cpu_step(tmp_path, bits):
+    fp, calib = _gemm_alpha(tmp_path)
+    quantize(fp, calib, tmp_path / "q.onnx", output_bits=bits, sqnr=False)
+    res = CliRunner().invoke(cli, ["check", str(tmp_path / "q.onnx")])
+    assert res.exit_code == 0, res.output  # bits 16: exit 2 "writes the int16 tensor ... with a cpu step"
+    assert "alpha=2.0" in res.output
+
+
+def test_check_on_a_cpu_target_does_not_blame_the_neural_art(mlp16, tmp_path):
+    res = CliRunner().invoke(cli, ["check", str(mlp16), "--target", "cortex-m55", "--json", str(tmp_path / "r.json")])
+    rep = json.loads((tmp_path / "r.json").read_text())
+    reasons = [r for s in rep["steps"] for r in s["reasons"]]
+    assert not any("Neural-ART" in r for r in reasons), reasons
