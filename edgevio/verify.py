@@ -304,21 +304,26 @@ def localize(program: Program, build_dir: Path, fw: Path, sim: str, vectors_path
     dumps = run.steps.get(vector, {})
     for i, step in enumerate(program.steps):
         name = step.outputs[0]
-        want = np.ascontiguousarray(ref[name][0]).view(np.int8).ravel()
+        # compare in elements of the tensor's dtype (int16 steps dump 2 bytes per element,
+        # little endian): a byte index is not an element index, and a byte is not a value
+        dtype = np.dtype(program.tensors[name].dtype).newbyteorder("<")
+        want = np.ascontiguousarray(ref[name][0]).astype(dtype).ravel()
         if i not in dumps:
             return {"step": i, "name": step.name, "op": step.op, "source": step.source, "tensor": name,
                     "missing": True}
-        got = np.frombuffer(dumps[i], dtype=np.int8)
-        if got.size != want.size or (got != want).any():
-            if got.size != want.size:
-                return {"step": i, "name": step.name, "op": step.op, "source": step.source, "tensor": name,
-                        "size_firmware": int(got.size), "size_reference": int(want.size)}
+        raw = dumps[i]
+        if len(raw) != want.nbytes:
+            return {"step": i, "name": step.name, "op": step.op, "source": step.source, "tensor": name,
+                    "size_firmware": len(raw), "size_reference": int(want.nbytes)}
+        got = np.frombuffer(raw, dtype=dtype)
+        if (got != want).any():
             flat = _first_difference(got, want)
             shape = program.tensors[name].shape
             return {"step": i, "name": step.name, "op": step.op, "source": step.source, "tensor": name,
                     "vector": vector, "flat_index": flat, "index": [int(v) for v in np.unravel_index(flat, shape)],
                     "firmware": int(got[flat]), "reference": int(want[flat]),
-                    "differing": int((got != want).sum()), "bytes": int(want.size)}
+                    "differing": int((got != want).sum()), "elements": int(want.size),
+                    "dtype": np.dtype(program.tensors[name].dtype).name}
     return None
 
 

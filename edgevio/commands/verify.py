@@ -16,7 +16,7 @@ def _mismatch_sentence(w: dict) -> str:
         return f"first differing step: {head}, tensor {w['tensor']!r} (firmware output missing or of wrong size)"
     return (f"first differing step: {head}, tensor {w['tensor']!r} at index {tuple(w['index'])} of vector "
             f"{w['vector']}: firmware {w['firmware']}, reference {w['reference']} "
-            f"({w['differing']} of {w['bytes']} bytes differ)")
+            f"({w['differing']} of {w['elements']} {w['dtype']} values differ)")
 
 
 @click.command("verify")
