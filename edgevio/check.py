@@ -246,8 +246,6 @@ def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str)
     facts = step_facts(prog, step)
     if step.op == "cpu":
         return {"unit": "cpu", "reasons": [f"{step.params['onnx_op']}: {step.params['reason']}"], "notes": [], "facts": facts}
-    if any(prog.tensors[n].dtype == "int16" for n in step.inputs + step.outputs):
-        return {"unit": "cpu", "reasons": [WIDE_REASON], "notes": [], "facts": facts}
     if not table:
         return {"unit": default_unit, "reasons": [], "notes": [], "facts": facts}
     rule = table.get(step.op)
@@ -269,6 +267,11 @@ def place(prog: Program, step: Step, table: dict[str, _Rule], default_unit: str)
                 reasons.append(sentence)
             else:
                 notes.append(sentence)
+    # after the table: only a step the table would give the NPU is moved off it by its int16
+    # tensors (on a CPU-only target the table's own reason stands)
+    if unit == "npu" and any(prog.tensors[n].dtype == "int16" for n in step.inputs + step.outputs):
+        unit = "cpu"
+        reasons.append(WIDE_REASON)
     return {"unit": unit, "reasons": reasons, "notes": notes, "facts": facts}
 
 

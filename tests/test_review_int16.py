@@ -92,3 +92,25 @@ def test_check_on_a_cpu_target_does_not_blame_the_neural_art(mlp16, tmp_path):
     rep = json.loads((tmp_path / "r.json").read_text())
     reasons = [r for s in rep["steps"] for r in s["reasons"]]
     assert not any("Neural-ART" in r for r in reasons), reasons
+
+
+def test_quantize_keeps_an_unlowerable_producer_int8(tmp_path):
+    fp, calib = _gemm_alpha(tmp_path)
+    rep = quantize(fp, calib, tmp_path / "q.onnx", output_bits=16, sqnr=False)
+    assert rep["int16_outputs"] == [] and "alpha=2.0" in rep["int8_outputs"]["y"], rep["int8_outputs"]
+
+
+def test_check_reports_an_int16_cpu_step_and_compile_refuses(tmp_path, monkeypatch):
+    """A QDQ model whose int16 output an unlowerable node writes (as another quantizer may
+    write it): check reports the cpu step, compile refuses in one sentence."""
+    from edgevio.quant import qdq
+
+    fp, calib = _gemm_alpha(tmp_path)
+    monkeypatch.setattr(qdq, "wide_producer_refusal", lambda node, consts: None)
+    assert quantize(fp, calib, tmp_path / "q.onnx", output_bits=16, sqnr=False)["int16_outputs"] == ["y"]
+    res = CliRunner().invoke(cli, ["check", str(tmp_path / "q.onnx"), "--json", str(tmp_path / "r.json")])
+    assert res.exit_code == 0 and "alpha=2.0" in res.output, res.output
+    steps = json.loads((tmp_path / "r.json").read_text())["steps"]
+    assert [s["op"] for s in steps] == ["cpu"], steps
+    res = CliRunner().invoke(cli, ["compile", str(tmp_path / "q.onnx"), "-o", str(tmp_path / "b")])
+    assert res.exit_code == 2 and res.output.count("error:") == 1 and "alpha=2.0" in res.output, res.output

@@ -164,8 +164,12 @@ class _Lowering:
         return {"act_min": lo, "act_max": hi}
 
     def check_dtypes(self, node, steps) -> None:
-        """int16 tensors are written only by WIDE_OPS and read only by WIDE_READERS."""
+        """int16 tensors are written only by WIDE_OPS and read only by WIDE_READERS (a "cpu"
+        step of partial lowering stands for a node no back end runs: its dtypes are the
+        model's, reported as they are)."""
         for st in steps:
+            if st.op == "cpu":
+                continue
             for name in st.outputs:
                 if self.tensors[name].dtype == "int16" and st.op not in WIDE_OPS:
                     raise self.fail(node, f"writes the int16 tensor {name!r} with a {st.op} step; int16 tensors come from "

@@ -85,6 +85,36 @@ def qparams16_from_range(lo: float, hi: float, what: str = "an activation") -> Q
     return QParams(scale, 0)
 
 
+def wide_producer_refusal(node: onnx.NodeProto, consts: dict) -> str | None:
+    """Why edgevio's lowering (lower/from_qdq.py op_Conv, op_Gemm, op_MatMul) refuses this
+    WIDE_PRODUCERS node whatever its quantization, or None: such a node becomes a CPU step,
+    which has no int16 output, so its output stays int8. Keep in step with those handlers."""
+    op = node.op_type
+    runtime = lambda i: len(node.input) <= i or node.input[i] not in consts  # noqa: E731
+    if op == "Gemm":
+        if attr(node, "transA", 0):
+            return "transA=1 is not supported"
+        if runtime(1):
+            return "a Gemm of two runtime tensors"
+        alpha, beta = float(attr(node, "alpha", 1.0)), float(attr(node, "beta", 1.0))
+        if alpha != 1.0 or (beta != 1.0 and len(node.input) > 2 and node.input[2]):
+            return f"alpha={alpha}, beta={beta} are not supported"
+    if op == "MatMul":
+        w = consts.get(node.input[1])
+        if w is None or len(getattr(w, "dims", ())) != 2:
+            return "a MatMul between two runtime tensors"
+    if op == "Conv":
+        w = consts.get(node.input[1])
+        if w is None:
+            return "a Conv with runtime weights"
+        spatial = len(getattr(w, "dims", ())) - 2
+        if spatial not in (1, 2):
+            return f"{spatial}-D convolution is not supported"
+        if attr_str(node, "auto_pad", "NOTSET") not in ("NOTSET", "VALID", "SAME_UPPER", "SAME_LOWER"):
+            return f"auto_pad {attr_str(node, 'auto_pad', 'NOTSET')} is not supported"
+    return None
+
+
 def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dict[str, QParams]
                   ) -> tuple[list[str], dict[str, str]]:
     """The tensors output_bits 16 makes int16 (in graph order), and for each graph output left
@@ -95,6 +125,8 @@ def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dic
         for i in n.input:
             consumers.setdefault(i, []).append(n)
     outputs = {o.name for o in model.graph.output}
+    consts = {i.name: i for i in model.graph.initializer}
+    consts.update({n.output[0]: attr(n, "value", None) for n in model.graph.node if n.op_type == "Constant"})
     wide: set[str] = set()
 
     def widen(t: str) -> str | None:
@@ -103,6 +135,9 @@ def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dic
             return "it is not an int8 tensor of the integer program"
         op = node.op_type
         if op in WIDE_PRODUCERS:
+            why = wide_producer_refusal(node, consts)
+            if why is not None:
+                return f"its producer {node.name} ({op}) has no integer lowering: {why}"
             wide.add(t)
             return None
         sole = lambda x: x not in outputs and len(consumers.get(x, [])) == 1  # noqa: E731
