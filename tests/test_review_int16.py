@@ -114,3 +114,37 @@ def test_check_reports_an_int16_cpu_step_and_compile_refuses(tmp_path, monkeypat
     assert [s["op"] for s in steps] == ["cpu"], steps
     res = CliRunner().invoke(cli, ["compile", str(tmp_path / "q.onnx"), "-o", str(tmp_path / "b")])
     assert res.exit_code == 2 and res.output.count("error:") == 1 and "alpha=2.0" in res.output, res.output
+
+
+def _passthrough(tmp_path, identity: bool):
+    rng = np.random.default_rng(0)
+    w = numpy_helper.from_array(rng.standard_normal((6, 4)).astype(np.float32), "W")
+    nodes = [helper.make_node("Gemm", ["x", "W"], ["y"])] + ([helper.make_node("Identity", ["x"], ["x2"])] if identity else [])
+    second = "x2" if identity else "x"
+    g = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 6])],
+                          [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 4]),
+                           helper.make_tensor_value_info(second, TensorProto.FLOAT, [1, 6])], [w])
+    m = helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)])
+    m.ir_version = 8
+    onnx.save(m, tmp_path / "g.onnx")
+    fileio.write_npz(tmp_path / "g.npz", {"x": rng.standard_normal((32, 6)).astype(np.float32)})
+    return tmp_path / "g.onnx", tmp_path / "g.npz"
+
+
+@pytest.mark.parametrize("bits", ["8", "16"])
+def test_quantize_refuses_an_output_that_is_an_input(tmp_path, bits):
+    fp, calib = _passthrough(tmp_path, identity=False)
+    res = CliRunner().invoke(cli, ["quantize", str(fp), "--calib", str(calib), "-o", str(tmp_path / "q.onnx"),
+                                   "--output-bits", bits])
+    assert res.exit_code == 2, res.output
+    assert res.output.count("error:") == 1 and "'x' is also a model input" in res.output, res.output
+    assert not (tmp_path / "q.onnx").exists()
+
+
+@pytest.mark.parametrize("bits", [8, 16])
+def test_an_identity_of_an_input_as_output_compiles(tmp_path, bits):
+    fp, calib = _passthrough(tmp_path, identity=True)
+    rep = quantize(fp, calib, tmp_path / "q.onnx", output_bits=bits, sqnr=False)
+    assert rep["int16_outputs"] == (["y"] if bits == 16 else []), rep
+    res = CliRunner().invoke(cli, ["compile", str(tmp_path / "q.onnx"), "-o", str(tmp_path / "b")])
+    assert res.exit_code == 0, res.output

@@ -223,6 +223,10 @@ def quantize(model_path: str | Path, calib_path: str | Path, out_path: str | Pat
     model = load_model(model_path, "model")
     if any(n.op_type in ("QuantizeLinear", "DequantizeLinear") for n in model.graph.node):
         raise UserError(f"{source} already contains QuantizeLinear/DequantizeLinear nodes: it is quantized already.")
+    passed = [o.name for o in model.graph.output if o.name in {vi.name for vi in graph_inputs(model)}]
+    if passed:  # no node writes it, so no int8 pair can stand before it (and the lowering refuses it)
+        raise UserError(f"{source}: model output {passed[0]!r} is also a model input, which the firmware would only "
+                        "copy; remove it from the graph outputs.")
     model = set_input_shapes(model, input_shapes or {}, source)
     calib = fileio.open_npz_lazy(calib_path, "calibration")  # read batch by batch: flat memory
     prepared, prep_stats = prepare(model, source)
