@@ -14,12 +14,11 @@ from edgevio import fileio
 from edgevio.check import WIDE_REASON, check
 from edgevio.codegen import targets
 from edgevio.commands.compile import compile_model
-from edgevio.infer import run_onnxruntime
 from edgevio.lower.from_qdq import lower_qdq
 from edgevio.quant.quantize import format_report, quantize
 from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
 from edgevio.verify import verify_build
-from helpers import agreement, requantize_float
+from helpers import agreement, int16_output_tolerance, isolated_steps
 
 torch = pytest.importorskip("torch")
 nn = torch.nn
@@ -115,7 +114,7 @@ WIDE_STEP = {"fc": {"fc"}, "conv": {"conv", "reshape"}, "add_sub_mul": {"add", "
 
 
 @pytest.mark.parametrize("name", sorted(WIDE_STEP))
-def test_outputs_int16_and_ort_agrees_with_the_integer_reference(quantized, name):
+def test_outputs_are_int16_through_quantize_and_lowering(quantized, name):
     root, fp, shape, reps = quantized[name]
     rep = reps[16]
     assert rep["output_bits"] == 16 and sorted(rep["int16_outputs"]) == sorted(rep["output_sqnr_db"])
@@ -135,15 +134,35 @@ def test_outputs_int16_and_ort_agrees_with_the_integer_reference(quantized, name
             assert all(prog.tensors[i].dtype == "int8" for i in s.inputs)
     held = {"x": np.random.default_rng(5).standard_normal((80,) + shape).astype(np.float32)}
     ref = run_program(prog, quantize_inputs(prog, held))
-    ort_out = run_onnxruntime(q, held)
-    for fname, qname in prog.float_outputs.items():
-        assert ref[qname].dtype == np.int16
-        worst, same = agreement(ref[qname], requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape))
-        assert worst <= 1 and same >= 0.98, f"{fname}: max diff {worst} LSB, {same:.2%} identical"
+    assert all(ref[q].dtype == np.int16 for q in prog.float_outputs.values())
     # and the int16 output is the finer one: SQNR against float above the int8 build's
     assert min(rep["output_sqnr_db"].values()) > min(reps[8]["output_sqnr_db"].values())
     deq = dequantize_outputs(prog, ref)
     assert all(v.dtype == np.float32 for v in deq.values())
+
+
+@pytest.mark.parametrize("name", sorted(WIDE_STEP))
+def test_onnxruntime_agrees_step_by_step_and_within_the_upstream_tolerance(quantized, name):
+    """Every step fed onnxruntime's own inputs (int16 steps too) is within 1 LSB of it. End
+    to end an int16 output is compared in real units: 1 LSB plus onnxruntime's float32 error
+    plus what the int8 inputs of its step, as far as they differ from onnxruntime's, move it
+    by (helpers.int16_output_tolerance)."""
+    root, _, shape, _ = quantized[name]
+    q = root / f"{name}.16.q.onnx"
+    prog = lower_qdq(q)
+    held = {"x": np.random.default_rng(5).standard_normal((80,) + shape).astype(np.float32)}
+    steps = isolated_steps(q, prog, held)
+    for step, got, ref in steps.values():
+        worst, same = agreement(ref, got[step.outputs[0]])
+        assert worst <= 1 and same >= 0.98, f"{step.name} ({step.op}): max {worst} LSB, {same:.2%} identical"
+        if prog.tensors[step.outputs[0]].dtype == "int16":  # no cancellation here: the bound admits no 2 LSB
+            assert (int16_output_tolerance(prog, step.outputs[0], {"": np.zeros(len(ref))}) < 2).all()
+    got = next(iter(steps.values()))[1]  # onnxruntime's every tensor, end to end
+    ref = run_program(prog, quantize_inputs(prog, held), keep_all=True)
+    diffs = {t: np.abs(ref[t].reshape(len(got[t]), -1).astype(np.int32) - got[t].reshape(len(got[t]), -1)).max(axis=1)
+             for t in got if t in ref}
+    for out in prog.outputs:
+        assert (diffs[out] <= int16_output_tolerance(prog, out, diffs)).all(), out
 
 
 def test_output_with_no_int16_kernel_stays_int8_and_says_why(quantized):
@@ -250,3 +269,62 @@ def test_random_geometry_int16_outputs_bit_exact_m55(tmp_path, seed):
     compile_model(tmp_path / "prog", "cortex-m55", tmp_path / "b", n_vectors=100, seed=seed)
     r = verify_build(tmp_path / "b", sim="qemu")
     assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+class CancelSub(nn.Module):  # a small difference of two large tensors: y's LSB ~2^18 times finer than a's
+    def __init__(self):
+        super().__init__()
+        self.a, self.b = nn.Linear(6, 4), nn.Linear(6, 4)
+        with torch.no_grad():
+            self.b.weight.copy_(self.a.weight * 1.001)
+            self.b.bias.copy_(self.a.bias)
+
+    def forward(self, x):
+        return self.a(x) * 100 - self.b(x) * 100
+
+
+@pytest.fixture(scope="module")
+def cancel_sub(tmp_path_factory):
+    root = tmp_path_factory.mktemp("cancel")
+    torch.manual_seed(0)
+    fp = root / "c.onnx"
+    torch.onnx.export(CancelSub().eval(), (torch.zeros(1, 6),), str(fp), input_names=["x"], output_names=["y"],
+                      opset_version=17, dynamo=False)
+    x = {"x": np.random.default_rng(0).standard_normal((200, 6)).astype(np.float32) * 3}
+    fileio.write_npz(root / "c.npz", x)
+    quantize(fp, root / "c.npz", root / "c.q.onnx", output_bits=16, sqnr=False)
+    return root / "c.q.onnx", {"x": x["x"][:120]}
+
+
+@pytest.mark.parametrize("rounding", ["single", "double"])
+def test_int16_sub_is_near_exact_where_onnxruntime_is_not(cancel_sub, rounding):
+    """onnxruntime computes DQ(a) - DQ(b) in float32: at |a| ~ 500 a float32 ulp is ~2 LSB of
+    this y, so it errs by up to ~3 LSB; the integer sub (left_shift 22) stays within 0.62 (0.97 at int8 ADD's 20)."""
+    q, held = cancel_sub
+    prog = lower_qdq(q, rounding)
+    (step, got, ref), = [v for v in isolated_steps(q, prog, held).values() if v[0].op == "sub"]
+    ta, tb, ty = (prog.tensors[t] for t in step.inputs + step.outputs)
+    a, b = (got[t].astype(np.float64) - prog.tensors[t].zero_point for t in step.inputs)
+    exact = (a * np.float32(ta.scale) - b * np.float32(tb.scale)) / np.float32(ty.scale)
+    inside = np.abs(exact) < 32000  # not saturated
+    assert inside.mean() > 0.9
+    assert np.abs(ref - exact)[inside].max() <= 0.62  # 0.5 + two operand roundings of 2^-22 (0.06 LSB each here)
+    f32 = lambda v, t: (v.astype(np.float32) * np.float32(t.scale))  # noqa: E731
+    ort_f32 = np.clip(np.rint((f32(a, ta) - f32(b, tb)) / np.float32(ty.scale)), -32768, 32767)
+    assert np.array_equal(got[step.outputs[0]], ort_f32)  # onnxruntime is exactly float32 arithmetic ...
+    assert np.abs(got[step.outputs[0]] - exact)[inside].max() > 1  # ... more than 1 LSB from exact here
+
+
+def test_end_to_end_tolerance_covers_upstream_int8_differences(cancel_sub):
+    """Double rounding: the fcs differ from onnxruntime by 1 int8 LSB now and then, which is
+    tens of thousands of LSB of this int16 y; the tolerance accounts for exactly that."""
+    q, held = cancel_sub
+    prog = lower_qdq(q, "double")
+    got = next(iter(isolated_steps(q, prog, held).values()))[1]
+    ref = run_program(prog, quantize_inputs(prog, held), keep_all=True)
+    diffs = {t: np.abs(ref[t].reshape(len(got[t]), -1).astype(np.int32) - got[t].reshape(len(got[t]), -1)).max(axis=1)
+             for t in got if t in ref}
+    (out,) = prog.outputs
+    tol = int16_output_tolerance(prog, out, diffs)
+    assert diffs[out].max() > 1000 and (diffs[out] <= tol).all()
+    assert (tol[diffs[out] <= 3] < 6).any()  # where upstream agrees: 1 + onnxruntime's float32 error (3.8 LSB)

@@ -8,8 +8,8 @@ import pytest
 from edgevio import testmodels
 from edgevio.lower.from_qdq import lower_qdq
 from edgevio.lower.program import Program
-from edgevio.refint.interpreter import _compiled, _const_env, _execute, quantize_inputs, run_program
-from helpers import agreement, ort_run, requantize_float
+from edgevio.refint.interpreter import quantize_inputs, run_program
+from helpers import agreement, isolated_step_agreement, ort_run, requantize_float
 
 
 @pytest.mark.parametrize("name", testmodels.NAMES)
@@ -25,34 +25,12 @@ def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
         assert worst <= 1 and same >= 0.98, f"{name}/{fname}: max diff {worst} LSB, {same:.2%} identical"
 
 
-def _isolated_step_agreement(qpath, prog: Program, data, rounding):
-    """Feed each step onnxruntime's own int8 (int16) inputs: the kernel-level cross-check."""
-    model = onnx.load(str(qpath))
-    names = [t for t, v in prog.tensors.items() if v.kind != "const"]
-    have = {o.name for o in model.graph.output}
-    elem = {"int8": onnx.TensorProto.INT8, "int16": onnx.TensorProto.INT16}
-    model.graph.output.extend(onnx.helper.make_tensor_value_info(t, elem[prog.tensors[t].dtype], None)
-                              for t in names if t not in have)
-    got = ort_run(model, data, names)
-    n = len(next(iter(data.values())))
-    results = {}
-    for step in prog.steps:
-        ins = [i for i in step.inputs if prog.tensors[i].kind != "const"]
-        sub = Program(prog.tensors, [step], ins, step.outputs, prog.consts, rounding)
-        env = _const_env(prog)
-        env.update({i: got[i] for i in ins})
-        _execute(env, n, _compiled(sub))
-        out = step.outputs[0]
-        results[step.name] = agreement(env[out].reshape(got[out].shape), got[out])
-    return results
-
-
 @pytest.mark.parametrize("rounding", ["single", "double"])
 @pytest.mark.parametrize("name", ["depthwise_pools", "residual_add", "concat_scales", "gated_temporal"])
 def test_every_integer_step_matches_onnxruntime_in_isolation(quantized_models, name, rounding):
     _, _, qpath = quantized_models[name]
     prog = lower_qdq(qpath, rounding)
-    res = _isolated_step_agreement(qpath, prog, testmodels.calibration(name, 40, seed=5), rounding)
+    res = isolated_step_agreement(qpath, prog, testmodels.calibration(name, 40, seed=5), rounding)
     for step, (worst, same) in res.items():
         assert worst <= 1 and same >= 0.98, f"{name} step {step}: max {worst} LSB, {same:.2%} identical ({rounding})"
 

@@ -619,11 +619,16 @@ class _Lowering:
             m, sh = quantize_multiplier(ta.scale * tb.scale / s_y / 2.0 ** ls)
             params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "left_shift": ls, "y_mult": m, "y_shift": sh}
         else:
+            # int8 y: TFLite's 20 bits. int16 y: its LSB can be ~2^18 times finer than the
+            # inputs', so each rescaled operand's rounding (2^-left_shift of an input LSB) would
+            # cost up to 0.25 LSB of y at 20; 22 (255 << 22 < 2^30, the sum of two halves too)
+            # leaves a quarter of that
+            ls = left_shift_for(255) if self.tensors[y].dtype == "int16" else ADD_LEFT_SHIFT
             twice_max = 2.0 * max(ta.scale, tb.scale)
             am, ash = quantize_multiplier(ta.scale / twice_max)
             bm, bsh = quantize_multiplier(tb.scale / twice_max)
-            ym, ysh = quantize_multiplier(twice_max / ((1 << ADD_LEFT_SHIFT) * s_y))
-            params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "left_shift": ADD_LEFT_SHIFT,
+            ym, ysh = quantize_multiplier(twice_max / ((1 << ls) * s_y))
+            params = {"a_zp": ta.zero_point, "b_zp": tb.zero_point, "y_zp": zp_y, "left_shift": ls,
                       "a_mult": am, "a_shift": ash, "b_mult": bm, "b_shift": bsh, "y_mult": ym, "y_shift": ysh}
         params.update({**self.act_range(y), "a_shape": list(ta.shape), "b_shape": list(tb.shape)})
         self.emit(op, node, [a, b], [y], params)

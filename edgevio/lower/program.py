@@ -19,7 +19,7 @@ conv        inputs [x (1,C,H,W)], consts weight int8 (Co, C/groups, kh, kw), bia
 fc          inputs [x (..., K)], consts weight int8 (N, K), bias int32 (N), multiplier (N),
             shift (N). params x_zp, y_zp, act_min, act_max. Rows = all leading dims.
 add, sub    inputs [a, b] (numpy broadcasting to y's shape; either may be a const tensor).
-            params a_zp, b_zp, y_zp, left_shift (20), a_mult, a_shift, b_mult, b_shift,
+            params a_zp, b_zp, y_zp, left_shift (20; 22 for an int16 y), a_mult, a_shift, b_mult, b_shift,
             y_mult, y_shift, act_min, act_max (TFLite int8 ADD):
             sa = requant((a - a_zp) << left_shift, a_mult, a_shift), likewise sb;
             y = clamp(requant(sa +/- sb, y_mult, y_shift) + y_zp).
