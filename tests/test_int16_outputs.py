@@ -17,8 +17,9 @@ from edgevio.commands.compile import compile_model
 from edgevio.lower.from_qdq import lower_qdq
 from edgevio.quant.quantize import format_report, quantize
 from edgevio.refint.interpreter import dequantize_outputs, quantize_inputs, run_program
+from edgevio.refint.ortcheck import differences, int16_output_tolerance, isolated_steps
 from edgevio.verify import verify_build
-from helpers import agreement, int16_output_tolerance, isolated_steps
+from helpers import agreement
 
 torch = pytest.importorskip("torch")
 nn = torch.nn
@@ -159,8 +160,7 @@ def test_onnxruntime_agrees_step_by_step_and_within_the_upstream_tolerance(quant
             assert (int16_output_tolerance(prog, step.outputs[0], {"": np.zeros(len(ref))}) < 2).all()
     got = next(iter(steps.values()))[1]  # onnxruntime's every tensor, end to end
     ref = run_program(prog, quantize_inputs(prog, held), keep_all=True)
-    diffs = {t: np.abs(ref[t].reshape(len(got[t]), -1).astype(np.int32) - got[t].reshape(len(got[t]), -1)).max(axis=1)
-             for t in got if t in ref}
+    diffs = differences(prog, got, ref)
     for out in prog.outputs:
         assert (diffs[out] <= int16_output_tolerance(prog, out, diffs)).all(), out
 
@@ -322,8 +322,7 @@ def test_end_to_end_tolerance_covers_upstream_int8_differences(cancel_sub):
     prog = lower_qdq(q, "double")
     got = next(iter(isolated_steps(q, prog, held).values()))[1]
     ref = run_program(prog, quantize_inputs(prog, held), keep_all=True)
-    diffs = {t: np.abs(ref[t].reshape(len(got[t]), -1).astype(np.int32) - got[t].reshape(len(got[t]), -1)).max(axis=1)
-             for t in got if t in ref}
+    diffs = differences(prog, got, ref)
     (out,) = prog.outputs
     tol = int16_output_tolerance(prog, out, diffs)
     assert diffs[out].max() > 1000 and (diffs[out] <= tol).all()

@@ -1,14 +1,15 @@
 """Quantize -> lower -> reference interpreter, cross-checked against onnxruntime on the same
-QDQ model: at most 1 LSB apart on every element, at least 98% identical."""
+QDQ model: at most 1 LSB apart on every int8 element, at least 98% identical (int16 outputs:
+within edgevio.refint.ortcheck.int16_output_tolerance)."""
 
 import numpy as np
-import onnx
 import pytest
 
 from edgevio import testmodels
 from edgevio.lower.from_qdq import lower_qdq
 from edgevio.lower.program import Program
 from edgevio.refint.interpreter import quantize_inputs, run_program
+from edgevio.refint.ortcheck import differences, int16_output_tolerance, isolated_steps
 from helpers import agreement, isolated_step_agreement, ort_run, requantize_float
 
 
@@ -17,10 +18,15 @@ def test_reference_matches_onnxruntime_end_to_end(quantized_models, name):
     _, _, qpath = quantized_models[name]
     prog = lower_qdq(qpath)
     held_out = testmodels.calibration(name, 120, seed=99)
-    ref = run_program(prog, quantize_inputs(prog, held_out))
+    ref = run_program(prog, quantize_inputs(prog, held_out), keep_all=True)
     ort_out = ort_run(qpath, held_out)
+    got = next(iter(isolated_steps(qpath, prog, held_out).values()))[1]  # onnxruntime's every tensor
+    diffs = differences(prog, got, ref)
     for fname, qname in prog.float_outputs.items():
         expect = requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape)
+        if prog.tensors[qname].dtype == "int16":  # an int8 LSB upstream is thousands of its LSB
+            assert (diffs[qname] <= int16_output_tolerance(prog, qname, diffs)).all(), f"{name}/{fname}"
+            continue
         worst, same = agreement(ref[qname], expect)
         assert worst <= 1 and same >= 0.98, f"{name}/{fname}: max diff {worst} LSB, {same:.2%} identical"
 
