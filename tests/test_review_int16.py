@@ -1,14 +1,13 @@
-"""Review of the int16-output change (issue 13): reproductions that fail today.
+"""int16 outputs at the edges (review of issue 13):
 
-1. verify's localization of a mismatching int16 step (edgevio/verify.py localize) indexes
-   the step's bytes as if they were elements: a mismatch in the upper half of the bytes
-   raises ValueError out of np.unravel_index (a traceback instead of exit 1), a lower one
-   reports a wrong index and byte values instead of the int16 values.
-2. check (partial lowering) refuses a model whose int16 output is written by a node edgevio
-   cannot lower (it becomes an opaque cpu step): exit 2, where --output-bits 8 reports the
-   cpu step and exits 0 (from_qdq.py check_dtypes after _outputs does not exempt "cpu").
-3. check on a target with no NPU (cortex-m55) gives int16 steps the reason "the Neural-ART
-   takes int8 activations only" (check.py place tests dtype before the target's table).
+1. verify localizes a mismatching int16 step in int16 elements: its index and int16 values
+   (a byte index raised ValueError or named the wrong element).
+2. quantize widens only producers the lowering accepts (a Gemm with alpha 2 stays int8,
+   with the reason); a QDQ model whose int16 output an unlowerable node writes is reported
+   by check as a cpu step and refused by compile in one sentence.
+3. check on a target with no NPU gives int16 steps its table's reason, not the Neural-ART's.
+4. a graph output that is also a graph input is refused in one sentence (exit 2); an
+   Identity of the input as an output quantizes and compiles.
 """
 
 from __future__ import annotations
@@ -148,3 +147,10 @@ def test_an_identity_of_an_input_as_output_compiles(tmp_path, bits):
     assert rep["int16_outputs"] == (["y"] if bits == 16 else []), rep
     res = CliRunner().invoke(cli, ["compile", str(tmp_path / "q.onnx"), "-o", str(tmp_path / "b")])
     assert res.exit_code == 0, res.output
+
+
+def test_verify_cli_names_the_int16_element(mlp16, tmp_path):
+    res = CliRunner().invoke(cli, ["verify", str(_tampered_build(mlp16, tmp_path / "b", 6))])
+    assert res.exit_code == 1, res.output
+    assert re.search(r"tensor '[^']+' at index \(0, 6\) of vector \d+: firmware -?\d+, reference -?\d+ "
+                     r"\(\d+ of 7 int16 values differ\)", res.output), res.output
