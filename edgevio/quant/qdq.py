@@ -12,7 +12,7 @@ biases with scale s_x * s_w[c]. Rules that keep the integer program cheap and ex
 - output_bits 16 (int16_tensors): each graph output, and the tensors its producers write
   through pure data movement (Reshape/Flatten/Squeeze/Unsqueeze/Concat), is int16, symmetric
   (zero point 0, as TFLite's int16 activations), when those producers are Conv/Gemm/MatMul/
-  Add/Sub/Mul; their inputs stay int8. At opset < 21 standard QuantizeLinear has no int16,
+  Add/Sub/Mul the lowering accepts (wide_producer_refusal); their inputs stay int8. At opset < 21 standard QuantizeLinear has no int16,
   so these pairs are com.microsoft QuantizeLinear/DequantizeLinear, as onnxruntime's own
   quantizer writes them.
 """
