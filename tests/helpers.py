@@ -56,6 +56,14 @@ def agreement(a: np.ndarray, b: np.ndarray) -> tuple[int, float]:
     return int(d.max()), float((d == 0).mean())
 
 
+def isolated_step_agreement(qpath, prog: Program, data, rounding: str | None = None) -> dict[str, tuple[int, float]]:
+    """Per step, (max LSB difference, share identical) with onnxruntime on its own inputs."""
+    from edgevio.refint.ortcheck import isolated_steps
+
+    return {name: agreement(ref, got[step.outputs[0]])
+            for name, (step, got, ref) in isolated_steps(qpath, prog, data, rounding).items()}
+
+
 def allops_build(root, target: str, n_vectors: int):
     """A build directory of the hand-built all-ops program for `target`, under root."""
     from edgevio.codegen import testmodels

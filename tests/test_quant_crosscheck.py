@@ -1,15 +1,16 @@
 """Quantize -> lower -> reference interpreter, cross-checked against onnxruntime on the same
-QDQ model: at most 1 LSB apart on every element, at least 98% identical."""
+QDQ model: at most 1 LSB apart on every int8 element, at least 98% identical (int16 outputs:
+within edgevio.refint.ortcheck.int16_output_tolerance)."""
 
 import numpy as np
-import onnx
 import pytest
 
 from edgevio import testmodels
 from edgevio.lower.from_qdq import lower_qdq
 from edgevio.lower.program import Program
-from edgevio.refint.interpreter import _compiled, _const_env, _execute, quantize_inputs, run_program
-from helpers import agreement, ort_run, requantize_float
+from edgevio.refint.interpreter import quantize_inputs, run_program
+from edgevio.refint.ortcheck import differences, int16_output_tolerance, isolated_steps
+from helpers import agreement, isolated_step_agreement, ort_run, requantize_float
 
 
 ELEMENTWISE = {"add", "sub"}
@@ -34,10 +35,15 @@ def end_to_end_bound(prog: Program, qname: str) -> int:
 def _end_to_end(qpath, name, label):
     prog = lower_qdq(qpath)
     held_out = testmodels.calibration(name, 120, seed=99)
-    ref = run_program(prog, quantize_inputs(prog, held_out))
+    ref = run_program(prog, quantize_inputs(prog, held_out), keep_all=True)
     ort_out = ort_run(qpath, held_out)
+    got = next(iter(isolated_steps(qpath, prog, held_out).values()))[1]  # onnxruntime's every tensor
+    diffs = differences(prog, got, ref)
     for fname, qname in prog.float_outputs.items():
         expect = requantize_float(prog, qname, ort_out[fname]).reshape(ref[qname].shape)
+        if prog.tensors[qname].dtype == "int16":  # an int8 LSB upstream is thousands of its LSB
+            assert (diffs[qname] <= int16_output_tolerance(prog, qname, diffs)).all(), f"{name}/{fname}"
+            continue
         worst, same = agreement(ref[qname], expect)
         bound = end_to_end_bound(prog, qname)
         assert worst <= bound and same >= 0.98, \
@@ -60,34 +66,12 @@ def test_bias_corrected_residual_add_within_its_propagated_bound(quantized_model
     _end_to_end(q, "residual_add", "residual_add, bias correction on")
 
 
-def _isolated_step_agreement(qpath, prog: Program, data, rounding):
-    """Feed each step onnxruntime's own int8 (int16) inputs: the kernel-level cross-check."""
-    model = onnx.load(str(qpath))
-    names = [t for t, v in prog.tensors.items() if v.kind != "const"]
-    have = {o.name for o in model.graph.output}
-    elem = {"int8": onnx.TensorProto.INT8, "int16": onnx.TensorProto.INT16}
-    model.graph.output.extend(onnx.helper.make_tensor_value_info(t, elem[prog.tensors[t].dtype], None)
-                              for t in names if t not in have)
-    got = ort_run(model, data, names)
-    n = len(next(iter(data.values())))
-    results = {}
-    for step in prog.steps:
-        ins = [i for i in step.inputs if prog.tensors[i].kind != "const"]
-        sub = Program(prog.tensors, [step], ins, step.outputs, prog.consts, rounding)
-        env = _const_env(prog)
-        env.update({i: got[i] for i in ins})
-        _execute(env, n, _compiled(sub))
-        out = step.outputs[0]
-        results[step.name] = agreement(env[out].reshape(got[out].shape), got[out])
-    return results
-
-
 @pytest.mark.parametrize("rounding", ["single", "double"])
 @pytest.mark.parametrize("name", ["depthwise_pools", "residual_add", "concat_scales", "gated_temporal"])
 def test_every_integer_step_matches_onnxruntime_in_isolation(quantized_models, name, rounding):
     _, _, qpath = quantized_models[name]
     prog = lower_qdq(qpath, rounding)
-    res = _isolated_step_agreement(qpath, prog, testmodels.calibration(name, 40, seed=5), rounding)
+    res = isolated_step_agreement(qpath, prog, testmodels.calibration(name, 40, seed=5), rounding)
     for step, (worst, same) in res.items():
         assert worst <= 1 and same >= 0.98, f"{name} step {step}: max {worst} LSB, {same:.2%} identical ({rounding})"
 
