@@ -550,3 +550,102 @@ def test_conv_runner_equals_naive_loops(rounding, biased_out):
             assert got is out
             assert np.array_equal(out.view(np.uint8) ^ 0x80 if biased_out else out, want.view(np.uint8) if biased_out else want)
     assert bound >= 9 and depthwise >= 4
+
+
+def _single_rounding_exact(acc, bias, m, s, p):
+    """Single rounding in Python integers (no int64 carrier), clamped: the int64 mode's spec."""
+    out = np.empty(acc.shape, dtype=np.int64)
+    for idx in np.ndindex(acc.shape):
+        o = idx[-1]
+        t = 31 - int(s[o])
+        v = (((int(acc[idx]) + int(bias[o])) * int(m[o]) + (1 << (t - 1))) >> t) + p["y_zp"]
+        out[idx] = min(max(v, p["act_min"]), p["act_max"])
+    return out
+
+
+@pytest.mark.parametrize("y_zp,act", [(-128, (-128, 127)), (0, (-128, 127)), (127, (-128, 127)), (-5, (0, 90))])
+@pytest.mark.parametrize("shifts", [(-21, -22, -25), (-29, -30, -31), (-3, -22, 2)])
+def test_int64_requant_equals_exact_single_rounding(y_zp, act, shifts):
+    """Mode int64 (net right shifts past float64's 52 bits, or bound * M past 2^53) is the
+    exact single rounding, with y_zp folded into the constant where it fits and added after
+    the shift where it does not; ties land exactly on halves (M = 2^30)."""
+    m = np.array([1 << 30, (1 << 31) - 1, 1518500250], dtype=np.int32)
+    s = np.array(shifts, dtype=np.int32)
+    bias = np.array([0, -(1 << 27), (1 << 27) - 1], dtype=np.int64)
+    p = {"y_zp": y_zp, "act_min": act[0], "act_max": act[1]}
+    for bound in (1 << 28, (1 << 31) - 1):
+        rq = K._Requant(bias, m, s, p, "single", bound, (3,))
+        assert rq.mode == "int64"
+        rng = np.random.default_rng(bound % 1000 + y_zp + 128)
+        lim = bound - (1 << 27)
+        t = 31 - s.astype(np.int64)
+        ties = np.stack([np.int64(1) << np.maximum(t - 31, 0)] * 4) * np.array([[1], [-1], [3], [-3]])
+        ties = np.where(np.abs(ties) <= lim, ties, 0)  # within the bound the mode was built for
+        acc = np.concatenate([ties, [[lim] * 3, [-lim] * 3, [0] * 3, [1] * 3, [-1] * 3],
+                              rng.integers(-lim, lim, size=(300, 3))]).astype(np.int64)
+        want = _single_rounding_exact(acc, bias, m, s, p)
+        assert np.array_equal(rq(acc.astype(np.float64)).astype(np.int64), want)
+        y = np.empty(acc.shape, np.uint8)
+        rq.int64_epilogue(acc.shape)(acc.astype(np.float64), y)  # the bound runners' form: y + 128
+        assert np.array_equal(y.astype(np.int64) - 128, want)
+
+
+def test_int64_requant_folds_the_offset_only_where_it_fits():
+    m, s = np.array([(1 << 31) - 1], dtype=np.int32), np.array([-30], dtype=np.int32)  # t = 61
+    p = {"y_zp": 100, "act_min": -128, "act_max": 127}
+    zero = np.zeros(1, dtype=np.int64)
+    assert K._Requant(zero, m, s, p, "single", 1 << 20, (1,)).off64 is not None  # 228 * 2^61 > 2^63
+    assert K._Requant(zero, m, s, {**p, "y_zp": -128}, "single", 1 << 20, (1,)).off64 is None
+    # bound * M + 2^60 past 2^63: no exact int64 path, the general one
+    assert K._Requant(zero, m, s, p, "single", 1 << 32, (1,)).mode == "int"
+
+
+@pytest.mark.parametrize("biased_out", [False, True])
+def test_runners_in_int64_mode_equal_naive_loops(biased_out):
+    """conv_runner, depthwise_runner and fc_runner bind the int64 requantization (multipliers
+    so small that the net right shift is past 52 bits) and compute conv's / fc's exact values."""
+    seen = set()
+    for k, cfg in enumerate(CONV_CASES + MORE_CONV_CASES):
+        rng = np.random.default_rng(900 + k)
+        n = 2
+        wshape = (cfg["co"], cfg["c"] // cfg["g"]) + cfg["k"]
+        w = rng.integers(-127, 128, size=wshape, dtype=np.int8)
+        b = rng.integers(-5000, 5000, size=cfg["co"]).astype(np.int32)
+        m, s = quantize_multipliers(rng.uniform(2e-8, 4e-7, size=cfg["co"]))
+        p = {"strides": cfg["strides"], "pads": cfg["pads"], "dilations": cfg["dil"], "groups": cfg["g"],
+             "x_zp": int(rng.integers(-20, 20)), "y_zp": int(rng.integers(-10, 10)), "act_min": -120, "act_max": 127,
+             "x_shape4": [1, cfg["c"], *cfg["hw"]]}
+        plan = K.conv_plan(w, b, m, s, p, "single")
+        assert plan.requant.mode == "int64"
+        x_shape = (n, cfg["c"]) + cfg["hw"]
+        for name, runner in (("conv", K.conv_runner), ("depthwise", K.depthwise_runner)):
+            run = runner(plan, w.shape, p, x_shape, biased_out)
+            if run is None:
+                continue
+            seen.add(name)
+            out = None
+            for rep in range(2):  # the second run reuses every buffer
+                x = rng.integers(-128, 128, size=x_shape, dtype=np.int8)
+                want = naive_conv(x, w, b, m, s, p, "single")
+                out = np.empty(want.shape, np.int8) if out is None else out
+                run(x, out)
+                assert np.array_equal(out.view(np.uint8) ^ 0x80 if biased_out else out,
+                                      want.view(np.uint8) if biased_out else want)
+        # the plain path of the same plan (conv_planned) takes the int64 mode too
+        x = rng.integers(-128, 128, size=x_shape, dtype=np.int8)
+        assert np.array_equal(K.conv_planned(x, plan, w.shape, p), naive_conv(x, w, b, m, s, p, "single"))
+    assert seen == {"conv", "depthwise"}
+    rng = np.random.default_rng(5)
+    w = rng.integers(-127, 128, size=(24, 40), dtype=np.int8)
+    b = rng.integers(-5000, 5000, size=24).astype(np.int32)
+    m, s = quantize_multipliers(rng.uniform(2e-8, 4e-7, size=24))
+    p = {"x_zp": 3, "y_zp": -2, "act_min": -128, "act_max": 127}
+    plan = K.fc_plan(w, b, m, s, p, "single")
+    assert plan.requant.mode == "int64"
+    x = rng.integers(-128, 128, size=(5, 40), dtype=np.int8)
+    acc = (x.astype(np.int64) - 3) @ w.astype(np.int64).T
+    want = _single_rounding_exact(acc, b, m, s, p)
+    out = np.empty((5, 24), np.int8)
+    K.fc_runner(plan, x.shape, 1, biased_out=biased_out)(x, out)
+    assert np.array_equal(out.view(np.uint8).astype(np.int64) - 128 if biased_out else out, want)
+    assert np.array_equal(K.fc_planned(x, plan), want)

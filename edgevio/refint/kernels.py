@@ -179,8 +179,9 @@ class _Requant:
             self.c2 = np.exp2(shift.astype(np.float64)).reshape(shape)
             return
         if rounding != "single" or t_max > 52:
-            self.bias = bias.astype(np.float64).reshape(shape)
-            self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
+            if rounding != "single" or not self._fuse_int64(bias, multiplier, t, bound, shape):
+                self.bias = bias.astype(np.float64).reshape(shape)
+                self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
             return
         self.f = (multiplier.astype(np.float64) * np.exp2(-t.astype(np.float64))).reshape(shape)
         off = self.y_zp + 128
@@ -198,10 +199,58 @@ class _Requant:
         elif all(b * m + (1 << (tc - 1)) < (1 << 53) for b, m, tc in mts):  # the same, no fold
             self.mode = "floor"
             self.c = bias.astype(np.float64).reshape(shape) * self.f + 0.5
-        else:
+        elif not self._fuse_int64(bias, multiplier, t, bound, shape):
             self.mode = "int"
             self.bias = bias.astype(np.float64).reshape(shape)
             self.multiplier, self.shift, self.rounding = multiplier.reshape(shape), shift.reshape(shape), rounding
+
+    def _fuse_int64(self, bias, multiplier, t, bound, shape) -> bool:
+        """Set up mode "int64" (single rounding) if it is exact for these channels; say whether it is.
+
+        Single rounding is y = (a M + 2^(t-1)) >> t with a = acc + bias and t = 31 - shift,
+        an arithmetic (floor) shift. Adding a multiple of 2^t commutes with it, so with the
+        offset y_zp + 128 and the bias folded into one constant per channel,
+            y + y_zp + 128 = (acc M + (bias M + 2^(t-1) + (y_zp + 128) 2^t)) >> t,
+        all in int64: exact while every intermediate's magnitude, at most
+        bound M + 2^(t-1) + |y_zp + 128| 2^t, stays below 2^63 (checked per channel, Python
+        integers). Where the offset's term does not fit, it is added after the shift instead
+        (one more pass), which needs only bound M + 2^(t-1) below 2^63. This is the path for the shifts (t > 52) or products past 2^53 that
+        float64 cannot carry exactly. Where shift > 0 the reference saturates the result to
+        int32 before adding y_zp, which the int8 clamp makes no difference to. Then clip and the narrowing cast, as "fused"."""
+        off = self.y_zp + 128
+        ts = t.ravel().tolist()
+        bounds = np.broadcast_to(np.asarray(bound, dtype=np.int64), multiplier.shape).ravel().tolist()
+        ms = multiplier.astype(np.int64).ravel().tolist()
+        biases = np.broadcast_to(bias.astype(np.int64), multiplier.shape).ravel().tolist()
+        if any(tc < 1 or tc > 62 or b * m + (1 << (tc - 1)) >= (1 << 63) for b, m, tc in zip(bounds, ms, ts)):
+            return False
+        fold = all(b * m + (1 << (tc - 1)) + abs(off) * (1 << tc) < (1 << 63) for b, m, tc in zip(bounds, ms, ts))
+        consts = [bias_c * m + (1 << (tc - 1)) + (off << tc if fold else 0) for m, tc, bias_c in zip(ms, ts, biases)]
+        self.off64 = None if fold else np.int64(off)  # the offset, when added after the shift
+        self.mode = "int64"
+        self.m64 = multiplier.astype(np.int64).reshape(shape)
+        self.c64 = np.array(consts, dtype=np.int64).reshape(shape)
+        self.t64 = np.int64(ts[0]) if len(set(ts)) == 1 else t.astype(np.int64).reshape(shape)
+        return True
+
+    def int64_epilogue(self, acc_shape):
+        """Mode "int64": `run(acc, y)` writing the biased bits y + 128 (uint8) of accumulators
+        acc of acc_shape into y, its int64 buffer made once (a bound runner's epilogue)."""
+        a = np.empty(acc_shape, np.int64)
+        m, c, t, off = self.m64, self.c64, self.t64, self.off64
+        lo, hi = np.int64(self.act_min + 128), np.int64(self.act_max + 128)
+        multiply, add, right_shift, clip = np.multiply, np.add, np.right_shift, _clip
+
+        def run(acc: np.ndarray, y: np.ndarray) -> None:
+            a[...] = acc  # an integer-valued float32 / float64 accumulator: exact
+            multiply(a, m, a)
+            add(a, c, a)
+            right_shift(a, t, a)
+            if off is not None:
+                add(a, off, a)
+            clip(a, lo, hi, a)
+            y[...] = a  # in [0, 255] after the clip
+        return run
 
     def _fuse_double(self, bias, multiplier, shift, bound, shape) -> bool:
         """Set up mode "fused_double" if it is exact for these channels; say whether it is.
@@ -274,6 +323,19 @@ class _Requant:
         if self.mode == "int":
             y = _rq(acc.astype(np.float64) + self.bias, self.multiplier, self.shift, self.rounding)
             y = _clamp8(y + self.y_zp, self.act_min, self.act_max)
+        elif self.mode == "int64":
+            a = _scratch("requant64", acc.shape, np.int64)
+            a[...] = acc
+            np.multiply(a, self.m64, out=a)
+            np.add(a, self.c64, out=a)
+            np.right_shift(a, self.t64, out=a)
+            if self.off64 is not None:
+                np.add(a, self.off64, out=a)
+            _clip(a, self.act_min + 128, self.act_max + 128, out=a)
+            y = (np.empty(acc.shape, dtype=np.int8) if out is None else out).view(np.uint8)
+            y[...] = a
+            y ^= 0x80
+            return y.view(np.int8)
         elif self.mode == "double":
             u = np.add(acc, self.bias, dtype=np.float64)
             u *= self.c1
@@ -487,7 +549,7 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
     (dh, dw), rq = p["dilations"], plan.requant
     top, left, bottom, right = p["pads"]
     hp, wp = h + top + bottom, w + left + right
-    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+    if (rq.mode not in _BINDABLE or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
             or (weight_shape[1] == 1 and g == co)):
         return None
     ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
@@ -504,8 +566,9 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
         acc_t = np.empty((g, n * length, plan.wmat.shape[1]), plan.dtype)
         transposed = (cols_g.transpose(0, 2, 1), plan.wmat.transpose(0, 2, 1), acc_t, acc_t.transpose(0, 2, 1))
     acc3 = acc.reshape(co, n, length)
-    f, cst, ramp = rq._tiles(acc3.shape)
-    u = np.empty(acc3.shape, np.float64)
+    i64 = rq.int64_epilogue(acc3.shape) if rq.mode == "int64" else None
+    f, cst, ramp = (None, None, None) if i64 else rq._tiles(acc3.shape)
+    u = None if i64 else np.empty(acc3.shape, np.float64)
     r = np.empty(acc3.shape, np.float64) if ramp is not None else None
     lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
     y = np.empty((co, n, length), np.uint8)
@@ -527,13 +590,16 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
         else:
             matmul(transposed[0], transposed[1], transposed[2])
             acc[...] = transposed[3]
-        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
-        add(u, cst, u)
-        if r is not None:
-            clip(u, ramp[0], ramp[1], r)
-            add(u, r, u)
-        clip(u, lo, hi, u)
-        y[...] = u
+        if i64 is not None:
+            i64(acc3, y)
+        else:
+            multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+            add(u, cst, u)
+            if r is not None:
+                clip(u, ramp[0], ramp[1], r)
+                add(u, r, u)
+            clip(u, lo, hi, u)
+            y[...] = u
         if not biased_out:
             xor(y, 0x80, y)
         o = out.view(np.uint8).reshape(n, co, ho, wo)
@@ -558,7 +624,7 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
     (dh, dw), rq = p["dilations"], plan.requant
     top, left, bottom, right = p["pads"]
     hp, wp = h + top + bottom, w + left + right
-    if (rq.mode not in _FUSED or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
+    if (rq.mode not in _BINDABLE or tuple(p["strides"]) != (1, 1) or (kh, kw) == (hp, wp)
             or not (weight_shape[1] == 1 and g == co)):
         return None
     ho, wo = hp - dh * (kh - 1), wp - dw * (kw - 1)
@@ -582,8 +648,9 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
                                                   writeable=False)
         wk = np.ascontiguousarray(wm)
     acc3 = acc.reshape(c, n, hp * wp)
-    f, cst, ramp = rq._tiles(acc3.shape)
-    u = np.empty(acc3.shape, np.float64)
+    i64 = rq.int64_epilogue(acc3.shape) if rq.mode == "int64" else None
+    f, cst, ramp = (None, None, None) if i64 else rq._tiles(acc3.shape)
+    u = None if i64 else np.empty(acc3.shape, np.float64)
     r = np.empty(acc3.shape, np.float64) if ramp is not None else None
     lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
     y = np.empty((c, n, hp * wp), np.uint8)
@@ -604,13 +671,16 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
             for tap, col in taps[1:]:
                 multiply(tap, col, term)
                 add(head, term, head)
-        multiply(acc3, f, u)  # as _Requant.__call__, fused modes
-        add(u, cst, u)
-        if r is not None:
-            clip(u, ramp[0], ramp[1], r)
-            add(u, r, u)
-        clip(u, lo, hi, u)
-        y[...] = u
+        if i64 is not None:
+            i64(acc3, y)
+        else:
+            multiply(acc3, f, u)  # as _Requant.__call__, fused modes
+            add(u, cst, u)
+            if r is not None:
+                clip(u, ramp[0], ramp[1], r)
+                add(u, r, u)
+            clip(u, lo, hi, u)
+            y[...] = u
         if not biased_out:
             xor(y, 0x80, y)
         out.view(np.uint8).reshape(n, c, ho, wo)[...] = y4
@@ -678,7 +748,7 @@ def fc_plan(weight, bias, multiplier, shift, p, rounding, biased_input: bool = F
 
 
 def fc_planned(x, plan: _Gemm):
-    if plan.requant.mode in _FUSED and math.prod(x.shape[:-1]) * plan.wmat.shape[-1] <= _FC_SMALL:
+    if plan.requant.mode in _BINDABLE and math.prod(x.shape[:-1]) * plan.wmat.shape[-1] <= _FC_SMALL:
         return _fc_small(x, plan)  # the same result with fewer numpy calls
     xf = _scratch("cols", x.shape, plan.dtype)
     np.copyto(xf, x)
@@ -689,6 +759,7 @@ def fc_planned(x, plan: _Gemm):
 
 _FC_SMALL = 1 << 17  # output elements
 _FUSED = ("fused", "fused_double")
+_BINDABLE = _FUSED + ("int64",)  # the modes the bound runners take (int64 by its epilogue)
 
 
 def _product_on(threads: int, a: np.ndarray, b: np.ndarray, out: np.ndarray) -> None:
@@ -718,10 +789,11 @@ def fc_runner(plan: _Gemm, x_shape: tuple, budget: int, biased_in: bool = False,
     shared by all runners (the first call's buffers stay valid if scratch grows)."""
     rows = math.prod(x_shape[:-1])
     rq = plan.requant
-    if rq.mode not in _FUSED or rows * plan.wmat.shape[-1] > _FC_SMALL:
+    if rq.mode not in _BINDABLE or rows * plan.wmat.shape[-1] > _FC_SMALL:
         return None
     acc_shape = tuple(x_shape[:-1]) + plan.wmat.shape[-1:]
-    f, c, ramp = rq._tiles(acc_shape)
+    i64 = rq.int64_epilogue(acc_shape) if rq.mode == "int64" else None
+    f, c, ramp = (None, None, None) if i64 else rq._tiles(acc_shape)
     r = _scratch("fc_ramp", acc_shape, np.float64) if ramp is not None else None
     a, a_e = ramp if ramp is not None else (None, None)
     xf, acc = _scratch("fc_x", tuple(x_shape), plan.dtype), _scratch("fc_acc", acc_shape, plan.dtype)
@@ -738,14 +810,17 @@ def fc_runner(plan: _Gemm, x_shape: tuple, budget: int, biased_in: bool = False,
             matmul(xf, w, acc)
         else:
             _product_on(threads, xf, w, acc)
-        multiply(acc, f, u)  # the float32 acc is widened exactly first
-        add(u, c, u)
-        if r is not None:  # fused_double rounding: u + clip(u, a, a + e), see _Requant._fuse_double
-            clip(u, a, a_e, r)
-            add(u, r, u)
-        clip(u, lo, hi, u)
         y = views.bits(out)
-        y[...] = u  # truncation = floor: u >= 0 after the clip (assignment casts unsafely)
+        if i64 is not None:
+            i64(acc, y)
+        else:
+            multiply(acc, f, u)  # the float32 acc is widened exactly first
+            add(u, c, u)
+            if r is not None:  # fused_double rounding: u + clip(u, a, a + e), see _Requant._fuse_double
+                clip(u, a, a_e, r)
+                add(u, r, u)
+            clip(u, lo, hi, u)
+            y[...] = u  # truncation = floor: u >= 0 after the clip (assignment casts unsafely)
         if not biased_out:
             xor(y, 0x80, y)
         return out
