@@ -213,7 +213,13 @@ def run_parity(onnx_bytes: bytes, module, feeds: dict[str, np.ndarray]) -> float
     import onnxruntime as ort
     import torch
 
-    sess = ort.InferenceSession(onnx_bytes, providers=["CPUExecutionProvider"])
+    so = ort.SessionOptions()
+    # one example batch: onnxruntime's default pool (a thread per core, spin-waiting between
+    # ops) only burns the cores other work needs, and one thread keeps the figure the same
+    # on every machine
+    so.intra_op_num_threads = so.inter_op_num_threads = 1
+    so.add_session_config_entry("session.intra_op.allow_spinning", "0")
+    sess = ort.InferenceSession(onnx_bytes, so, providers=["CPUExecutionProvider"])
     ort_out = sess.run(None, feeds)
     with torch.no_grad():
         ref = module(*[torch.from_numpy(feeds[i.name]) for i in sess.get_inputs()])
