@@ -18,6 +18,12 @@ import numpy as np
 
 from edgevio import fileio
 
+# The search's models keep int8 graph outputs (quantize --output-bits 8), in the pre-filter
+# and in the score alike: quantize's int16 default puts the output step on the Cortex-M55
+# (the Neural-ART takes int8 activations only), which would make every configuration of an
+# all-NPU space infeasible for a choice the search does not make.
+OUTPUT_BITS = 8
+
 
 def prefilter(model: str, kwargs: dict[str, Any], target: str, workdir: Path, allow_cpu_steps: bool,
               latency_budget_us: float | None, calibration_windows: int = 16, seed: int = 0) -> dict[str, Any]:
@@ -36,7 +42,8 @@ def prefilter(model: str, kwargs: dict[str, Any], target: str, workdir: Path, al
     rng = np.random.default_rng(seed)
     fileio.write_npz(workdir / "untrained_calib.npz", {name: rng.standard_normal((calibration_windows, *shape[1:]))
                                                        .astype(np.float32) for name, shape in net.input_spec})
-    quantize(workdir / "untrained.onnx", workdir / "untrained_calib.npz", workdir / "untrained.q.onnx", sqnr=False)
+    quantize(workdir / "untrained.onnx", workdir / "untrained_calib.npz", workdir / "untrained.q.onnx", sqnr=False,
+             output_bits=OUTPUT_BITS)
     report = check_model(str(workdir / "untrained.q.onnx"), target)
     s, m = report["summary"], report["memory"]
     overs = [r["bytes"] - r["capacity"] for r in m["regions"].values() if r["capacity"]]  # 0 = unbounded

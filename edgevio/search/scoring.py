@@ -27,6 +27,7 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     from edgevio.export import export
     from edgevio.infer import reference_predictor
     from edgevio.quant.quantize import quantize
+    from edgevio.search.prefilter import OUTPUT_BITS
     from edgevio.zoo.postprocess import composer_from_metadata
 
     export(checkpoint, workdir / "model.onnx")
@@ -34,7 +35,7 @@ def int8_model(checkpoint: Path, workdir: Path, calib_windows: np.ndarray):
     scaler = json.loads(meta["edgevio.input_scaler"])
     mean, scale = np.asarray(scaler["mean"]), np.asarray(scaler["scale"])
     fileio.write_npz(workdir / "calib.npz", {"window": ((calib_windows - mean) / scale).astype(np.float32)})
-    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False)
+    quantize(workdir / "model.onnx", workdir / "calib.npz", workdir / "model.q.onnx", sqnr=False, output_bits=OUTPUT_BITS)
     predict_raw = reference_predictor(workdir / "model.q.onnx")
     return predict_raw, composer_from_metadata(meta), mean, scale
 
