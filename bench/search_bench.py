@@ -108,6 +108,10 @@ def main(argv: list[str]) -> int:
         print(f"| trial CPU time not training (pre-filter + int8 scoring) | {cpu['other_share']:.1%} "
               f"(pre-filter {cpu['prefilter']:.0f} s = {cpu['prefilter'] / cpu['total']:.1%}, scoring {cpu['score']:.0f} s, "
               f"of {cpu['total']:.0f} s) |")
+    ws = summary.get("worker_start")
+    if ws and ws["workers"]:
+        print(f"| worker start-up (imports before the first trial, not in the trials) | {ws['s']:.1f} s, "
+              f"{ws['cpu_s']:.1f} CPU s ({ws['workers']} worker{'s' if ws['workers'] > 1 else ''}) |")
     if b is not None:
         print(f"| best feasible int8 ATE (trial {b['number']}) | {b['ate_m']:.3f} m, {b['latency_us']:.0f} us, "
               f"{b['weights_bytes']:,} B |")

@@ -126,6 +126,7 @@ def summarize(study, space, target: str) -> dict[str, Any]:
                "prefilter": round(sum(x.get("prefilter_cpu_s", 0.0) for x in timing), 1),
                "score": round(sum(x.get("score_cpu_s", 0.0) for x in timing), 1),
                "other_share": round((cpu_total - cpu_train) / cpu_total, 4) if cpu_total else None}
+    starts = [v for k, v in study.user_attrs.items() if k.startswith("worker_") and k.endswith("_start")]
     return {
         "kind": "search", "study": study.study_name, "space": space.path, "model": space.model, "target": target,
         "objectives": list(space.objectives), "metric": _metric(best),
@@ -141,6 +142,9 @@ def summarize(study, space, target: str) -> dict[str, Any]:
                    "score": round(sum(x.get("score_s", 0.0) for x in timing), 1),
                    "other_share": round((total - train) / total, 4) if total else None},
         "cpu_s": cpu,
+        # each worker's imports before its first trial (study.preload): once per worker, not per trial
+        "worker_start": {"workers": len(starts), "s": round(sum(w.get("s", 0.0) for w in starts), 1),
+                         "cpu_s": round(sum(w.get("cpu_s", 0.0) for w in starts), 1)},
         "pareto_front": front, "best": best_rec, "trials": records, "files": list(FILES),
     }
 

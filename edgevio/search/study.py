@@ -139,10 +139,31 @@ def run_worker(spec: WorkerSpec, callbacks=()) -> None:
     pruner = make_pruner(space.pruner)
     storage = open_storage(spec.url, spec.heartbeat_s)
     study = open_study(spec.study, storage, space, spec.target, create=False, worker=spec.worker, pruner=pruner)
+    study.set_user_attr(f"worker_{spec.worker}_start", preload())
     ctx = TrialContext(space=space, target=spec.target, results=Path(spec.results), data=spec.data, pruner=pruner,
                        deadline=deadline)
     study.optimize(lambda t: objective(t, ctx), n_trials=spec.n_trials, timeout=spec.timeout,
                    catch=(Exception,), callbacks=list(callbacks), gc_after_trial=True)
+
+
+def preload() -> dict[str, float]:
+    """Import what every trial runs (export, quantization, check, the interpreter, training),
+    once per worker before its first trial, so that trial's timings are its own work, not
+    the worker's start-up; returns that start-up's wall and CPU seconds (results.json's
+    `worker_start`)."""
+    t0, c0 = time.perf_counter(), time.process_time()
+    import onnx  # noqa: F401
+    import onnxruntime  # noqa: F401
+
+    import edgevio.commands.check  # noqa: F401
+    import edgevio.export  # noqa: F401
+    import edgevio.infer  # noqa: F401
+    import edgevio.lower.from_qdq  # noqa: F401
+    import edgevio.quant.quantize  # noqa: F401
+    import edgevio.refint.interpreter  # noqa: F401
+    import edgevio.train.evaluate  # noqa: F401
+    import edgevio.train.loop  # noqa: F401
+    return {"s": round(time.perf_counter() - t0, 3), "cpu_s": round(time.process_time() - c0, 3)}
 
 
 def _worker_process(spec: WorkerSpec) -> None:
