@@ -266,3 +266,30 @@ def test_int8_rollout_of_the_increment_graph_tracks_the_float_one(tmp_path):
     assert angle_deg(est["int8"], est["float"]).max() < 1.0
     steps = np.linalg.norm(np.diff(est["int8"][:, :3], axis=0), axis=1)
     assert np.allclose(steps, np.linalg.norm([0.02, -0.01, 0.0]), atol=2e-3)  # 2 cm steps are not rounded away
+
+
+def test_parity_session_runs_on_one_thread_that_does_not_spin(monkeypatch):
+    """The parity check's onnxruntime session: one intra-op thread, no spin-waiting (the
+    default pool spins a thread per core), and the same difference a default session gives."""
+    import onnxruntime as ort
+
+    loaded = ex.load("seed000_csa_mcu")
+    data, module = ex.to_onnx(loaded)
+    feeds = ex.example_inputs(loaded.model)
+    seen = []
+    real = ort.InferenceSession
+
+    def recording(model, options=None, **kw):
+        seen.append(options)
+        return real(model, options, **kw)
+
+    monkeypatch.setattr(ort, "InferenceSession", recording)
+    diff = ex.run_parity(data, module, feeds)
+    (so,) = seen
+    assert so.intra_op_num_threads == 1 and so.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    default = real(data, providers=["CPUExecutionProvider"]).run(None, feeds)
+    with torch.no_grad():
+        ref = module(*[torch.from_numpy(v) for v in feeds.values()])
+    ref = ref if isinstance(ref, (tuple, list)) else (ref,)
+    assert diff == max(float(np.max(np.abs(r.numpy().astype(np.float64) - o.astype(np.float64))))
+                       for r, o in zip(ref, default))

@@ -137,6 +137,28 @@ def test_infeasible_configuration_never_trains(tmp_path, monkeypatch):
         assert t.system_attrs["constraints:latency_us_over"] > 0  # Optuna constraint: violated
     assert not glob.glob(str(out / "trials" / "*" / "ckpt.pt"))
     assert "2 infeasible and not trained" in text
+    import json
+
+    start = json.loads((out / "results.json").read_text())["worker_start"]  # the imports, before the trials
+    assert start["workers"] == 1 and start["s"] > 0 and start["cpu_s"] > 0
+
+
+def test_prefilter_keeps_int8_outputs_so_an_all_npu_configuration_passes(tmp_path):
+    """The pre-filter quantizes with int8 graph outputs: quantize's int16 default would put
+    the output step on the CPU and reject every configuration of an all-NPU space."""
+    import onnx
+
+    from edgevio.search.prefilter import prefilter
+
+    pre = prefilter("seed000_csa_mcu", {"num_blocks": 1}, "stm32n6-npu", tmp_path, False, None)
+    assert pre["cpu_steps"] == 0 and pre["feasible"], pre["reasons"]
+    model = onnx.load(str(tmp_path / "untrained.q.onnx"))
+    producers = {o: n for n in model.graph.node for o in n.output}
+    for out in model.graph.output:  # each output dequantizes an int8 tensor
+        dq = producers[out.name]
+        assert dq.op_type == "DequantizeLinear"
+        zp = next(i for i in model.graph.initializer if i.name == dq.input[2])
+        assert zp.data_type == onnx.TensorProto.INT8
 
 
 def test_timeout_stops_the_trial_under_way_and_records_it_failed(tmp_path):
