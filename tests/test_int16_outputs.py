@@ -250,3 +250,23 @@ def test_random_geometry_int16_outputs_bit_exact_m55(tmp_path, seed):
     compile_model(tmp_path / "prog", "cortex-m55", tmp_path / "b", n_vectors=100, seed=seed)
     r = verify_build(tmp_path / "b", sim="qemu")
     assert r["vectors"] == 100 and r["bytes_differing"] == 0, r["first_mismatch"]
+
+
+@pytest.mark.parametrize("name", sorted(WIDE_STEP))
+def test_small_batches_write_int16_outputs_as_the_generic_path(quantized, name):
+    """A small run (the interpreter's bound run, with int8 buffers of its own for its table,
+    GEMM and lut steps) gives every int16 step's values as the generic path (every tensor
+    kept) does, values past the int8 range included."""
+    from edgevio.refint.interpreter import Session
+
+    root, _, shape, _ = quantized[name]
+    prog = lower_qdq(root / f"{name}.16.q.onnx")
+    sess = Session(prog)
+    wide = [s.outputs[0] for s in prog.steps if prog.tensors[s.outputs[0]].dtype == "int16"]
+    held = quantize_inputs(prog, {"x": 4 * np.random.default_rng(6).standard_normal((2,) + shape).astype(np.float32)})
+    generic = sess.run(held, keep_all=True)
+    assert any(np.abs(generic[k].astype(np.int64)).max() > 127 for k in wide)  # a truncation would show
+    for n in (1, 2):
+        bound = sess.run({k: np.ascontiguousarray(v[:n]) for k, v in held.items()})
+        for k, v in bound.items():
+            assert v.dtype == np.int16 and np.array_equal(v, generic[k][:n]), k
