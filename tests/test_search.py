@@ -139,8 +139,23 @@ def test_infeasible_configuration_never_trains(tmp_path, monkeypatch):
     assert "2 infeasible and not trained" in text
     import json
 
-    start = json.loads((out / "results.json").read_text())["worker_start"]  # the imports, before the trials
-    assert start["workers"] == 1 and start["s"] > 0 and start["cpu_s"] > 0
+    # the worker's imports, before the trials (here ~0: this test process has them already)
+    start = json.loads((out / "results.json").read_text())["worker_start"]
+    assert start["workers"] == 1 and start["s"] >= 0 and start["cpu_s"] >= 0
+
+
+def test_worker_preload_imports_what_a_trial_runs():
+    """In a fresh process the preload pays the imports (seconds) and leaves the trial's
+    modules loaded."""
+    code = ("import json, sys; from edgevio.search.study import preload; t = preload(); "
+            "print(json.dumps([t, all(m in sys.modules for m in ('onnxruntime', 'edgevio.export', "
+            "'edgevio.quant.quantize', 'edgevio.refint.interpreter', 'edgevio.train.loop'))]))")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                         env={**os.environ, "PYTHONPATH": str(Path(__file__).resolve().parents[1])})
+    import json
+
+    timing, loaded = json.loads(res.stdout.strip().splitlines()[-1])
+    assert loaded and timing["s"] > 0.05 and timing["cpu_s"] > 0.05
 
 
 def test_prefilter_keeps_int8_outputs_so_an_all_npu_configuration_passes(tmp_path):
