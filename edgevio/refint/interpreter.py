@@ -77,9 +77,7 @@ def _step_binder(prog: Program, step: Step):
     if step.op in ("add", "sub", "mul"):
         table = K.elementwise_table(step.op, params, rounding)
         consts = [prog.consts[name] if prog.tensors[name].kind == "const" else None for name in step.inputs]
-        # its runner writes int8 buffers: an int16 result (a graph output head) takes the generic path
-        if (table is None or len(consts) != 2 or any(k is not None and k.dtype != np.int8 for k in consts)
-                or prog.tensors[step.outputs[0]].dtype != "int8"):
+        if table is None or len(consts) != 2 or any(k is not None and k.dtype != np.int8 for k in consts):
             return None
         shapes1 = [tuple(prog.tensors[name].shape) for name in step.inputs]
 
