@@ -33,7 +33,7 @@ METHOD_MODELS = MODELS + ("seed003_mcu",)
 ADAROUND_ITERS = 200
 # edgevio's variants in the issue-13 rows: label -> quantize() options
 VARIANTS = {
-    "minmax": {"equalization": "off", "bias_correction": "off"},
+    "minmax": {"equalization": "off", "bias_correction": "off", "output_bits": 8},  # the peer's work (run_methods takes it from _versus_ort)
     "default": {"bias_correction": "auto"},
     "default_out8": {"bias_correction": "auto", "output_bits": 8},
     "default+adaround": {"bias_correction": "auto", "adaround_iters": ADAROUND_ITERS},
@@ -130,13 +130,14 @@ def _sizes(quick: bool) -> tuple[int, int]:
 
 
 def _versus_ort(fpath, cpath, calib, inp, held, tmp, method) -> dict:
-    """edgevio's plain `method` (no equalization, no bias correction: the same work as the
-    peer) and quantize_static's, from the same calibration set: seconds and held-out SQNR."""
+    """edgevio's plain `method` (no equalization, no bias correction, int8 outputs: the same
+    work as the peer) and quantize_static's, from the same calibration set: seconds and
+    held-out SQNR."""
     from edgevio.quant.quantize import quantize
 
     ours, peer = tmp / f"{fpath.stem}.{method}.q.onnx", tmp / f"{fpath.stem}.{method}.ort.q.onnx"
     t0 = time.perf_counter()
-    quantize(fpath, cpath, ours, method=method, sqnr=False, equalization="off", bias_correction="off")
+    quantize(fpath, cpath, ours, method=method, sqnr=False, equalization="off", bias_correction="off", output_bits=8)
     t1 = time.perf_counter()
     _ort_quantize(fpath, calib, inp, peer, method)
     t2 = time.perf_counter()
@@ -335,7 +336,7 @@ def format_where(r: dict) -> str:
 
 
 def format_methods(rows: list[dict]) -> str:
-    out = ["| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
+    out = ["| model | edgevio MinMax, int8 outputs | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
            "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT | it chose | output alone int8 / int16 "
            "| output spread |",
            "|---|---|---|---|---|---|---|---|---|---|---|"]
@@ -347,7 +348,7 @@ def format_methods(rows: list[dict]) -> str:
         cells += [f"{r[f'ort_sqnr_db_{m}']} dB ({r[f'ort_seconds_{m}']} s)" for m in ("minmax", "entropy")]
         out.append(f"| {r['model']} | " + " | ".join(cells) + f" | {r['sqnr_db_default'] - best:+.2f} dB | {picks} "
                    f"| {r['cap_db_int8']} / {r['cap_db_int16']} dB | {r['output_spread']:.2g} |")
-    out += ["", "| model | edgevio MinMax | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
+    out += ["", "| model | edgevio MinMax, int8 outputs | edgevio --bias-correction auto | that, --output-bits 8 | that + AdaRound "
                 "| ORT MinMax | ORT Entropy | bias-correction auto - best ORT |", "|---|---|---|---|---|---|---|---|"]
     for r in rows:  # the same models, the output's input-dependent part only
         best = max(r["ort_centered_sqnr_db_minmax"], r["ort_centered_sqnr_db_entropy"])
