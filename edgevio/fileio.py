@@ -204,7 +204,7 @@ class LazyNpyMember:
         return self.shape[0] if self.shape else 1
 
     def __getitem__(self, key):
-        if isinstance(key, (int, np.integer)) and self.shape:  # one row, read alone (not a view of the whole array)
+        if isinstance(key, (int, np.integer)) and not isinstance(key, (bool, np.bool_)) and self.shape:  # one row, read alone (not a view of the whole array)
             i = int(key) + (self.shape[0] if key < 0 else 0)
             if not 0 <= i < self.shape[0]:
                 raise IndexError(f"index {int(key)} is out of bounds for {self.shape[0]} rows")

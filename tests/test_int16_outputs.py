@@ -347,3 +347,56 @@ def test_small_batches_write_int16_outputs_as_the_generic_path(quantized, name):
         bound = sess.run({k: np.ascontiguousarray(v[:n]) for k, v in held.items()})
         for k, v in bound.items():
             assert v.dtype == np.int16 and np.array_equal(v, generic[k][:n]), k
+
+
+# An add / mul writing int16 with a one-element operand (a scalar constant, or a size-1
+# activation in a batch of 1) once went through the int8 lookup table and came back int8.
+from edgevio.codegen import testmodels as _codegen_testmodels  # noqa: E402
+from edgevio.refint import kernels as K  # noqa: E402
+from edgevio.refint.interpreter import run_program as _run_program  # noqa: E402
+
+
+def _int16_step(op, const_shape):
+    b = _codegen_testmodels._B(0, "single")
+    b.tensor("x", (1, 16), scale=0.05, zp=3)
+    b.const_tensor("c", const_shape)
+    b.consts["c"][...] = 100
+    b.tensor("y", (1, 16), scale=0.0005, zp=0)
+    b.t["y"].dtype = "int16"
+    if op == "add":
+        b.addsub("add", "s", "x", "c", "y")
+    else:
+        b.mul("s", "x", "c", "y")
+    b.steps[-1].params.update(act_min=-32768, act_max=32767)
+    return b.program(["x"], ["y"])
+
+
+@pytest.mark.parametrize("const_shape", [(1,), (1, 16)], ids=["scalar", "row"])
+@pytest.mark.parametrize("op", ["add", "mul"])
+def test_int16_elementwise_with_a_const_operand(op, const_shape):
+    prog = _int16_step(op, const_shape)
+    x = np.arange(-128, 128, dtype=np.int8).reshape(16, 16)
+    got = _run_program(prog, {"x": x})["y"]
+    p, c = prog.steps[0].params, prog.consts["c"]
+    want = K._add_sub_direct(x, c, p, "single") if op == "add" else K._mul_direct(x, c, p, "single")
+    assert got.dtype == np.int16
+    assert np.array_equal(got, want)
+
+
+def test_int16_add_of_a_one_element_activation_in_a_batch_of_one():
+    """The same through an activation: x (1, 16) + s (1, 1) runs right in a batch of 2 but
+    truncated in a batch of 1 (s then has one element)."""
+    b = _codegen_testmodels._B(1, "single")
+    b.tensor("x", (1, 16), scale=0.05, zp=3)
+    b.tensor("s", (1, 1), scale=0.05, zp=-2)
+    b.tensor("y", (1, 16), scale=0.0005, zp=0)
+    b.t["y"].dtype = "int16"
+    b.addsub("add", "a", "x", "s", "y")
+    b.steps[-1].params.update(act_min=-32768, act_max=32767)
+    prog = b.program(["x", "s"], ["y"])
+    x = np.arange(-128, 128, dtype=np.int8).reshape(16, 16)
+    s = np.full((16, 1), 100, np.int8)
+    pairs = _run_program(prog, {"x": x[:2], "s": s[:2]})["y"]
+    one = _run_program(prog, {"x": x[:1], "s": s[:1]})["y"]
+    assert one.dtype == pairs.dtype == np.int16
+    assert np.array_equal(one[0], pairs[0])

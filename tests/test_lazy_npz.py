@@ -21,3 +21,12 @@ def test_one_row_is_read_alone(tmp_path):
         m[5]
     sub = layers.spaced_subset({"x": m}, 5, 3)["x"]
     assert np.array_equal(sub, x[[0, 2, 4]])
+
+
+def test_lazy_npz_member_indexed_by_a_python_bool_is_np_load(tmp_path):
+    """True is an int, but numpy's arr[True] adds an axis (shape (1, ...)): not the one-row path."""
+    from edgevio import fileio
+
+    a = np.arange(12, dtype=np.float32).reshape(4, 3)
+    np.savez(tmp_path / "a.npz", a=a)
+    assert fileio.open_npz_lazy(tmp_path / "a.npz")["a"][True].shape == a[True].shape

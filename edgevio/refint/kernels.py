@@ -987,7 +987,10 @@ def add_sub(a, b, p, rounding, subtract=False):
 
 def elementwise_table(op: str, p, rounding):
     """The (256, 256) int8 table of an add / sub / mul step (indexed by the operands' bits),
-    or None when its parameters are not plain integers (the direct kernel then runs)."""
+    or None when its parameters are not plain integers or it writes int16 (the lookups write
+    int8: the direct kernel then runs)."""
+    if _wide(p):
+        return None
     if op in ("add", "sub"):
         key = _scalars(p, _ADD_PARAMS)
         return None if key is None else _table(("add_sub", rounding, op == "sub") + key, lambda: _add_sub_direct(
