@@ -149,7 +149,7 @@ def test_softmax_attention_model_runs_all_integer_after_the_rewrite(tmp_path):
     shape = static_shapes(onnx.load(str(src)))["window"]
     calib = {"window": np.random.default_rng(0).standard_normal((64,) + shape[1:]).astype(np.float32)}
     fileio.write_npz(tmp_path / "cal.npz", calib)
-    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "sm.rw.q.onnx", sqnr=False)
+    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "sm.rw.q.onnx", sqnr=False, output_bits=8)  # all int8: NPU placement
     prog = lower_qdq(tmp_path / "sm.rw.q.onnx")  # not partial: every node has an integer step
     report = check(prog, targets.load("stm32n6-npu"))
     on_cpu = [s["op"] for s in report["steps"] if s["unit"] == "cpu"]
@@ -233,7 +233,7 @@ def test_lstm_model_lowers_fully_after_the_rewrite(tmp_path):
     assert res.exit_code == 0, res.output
     shape = static_shapes(onnx.load(str(src)))["imu"]
     fileio.write_npz(tmp_path / "cal.npz", {"imu": np.random.default_rng(0).standard_normal((16,) + shape[1:]).astype(np.float32)})
-    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "q.onnx", sqnr=False)
+    quantize(rewritten, tmp_path / "cal.npz", tmp_path / "q.onnx", sqnr=False, output_bits=8)  # all int8: NPU placement
     prog = lower_qdq(tmp_path / "q.onnx")
     from edgevio.refint.interpreter import is_batch_vectorizable
 
