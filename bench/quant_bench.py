@@ -173,7 +173,7 @@ def run(quick: bool = False) -> list[dict]:
                 row[f"ort_sqnr_db_{method}"] = r["ort_sqnr_db"]
             t0 = time.perf_counter()
             quantize(fpath, cpath, tmp / f"{name}.q.onnx", method="mse", equalization="off",
-                     bias_correction="off")  # mse, with the SQNR report
+                     bias_correction="off", output_bits=8)  # mse, with the SQNR report; int8 as the rows above
             row["quantize_s_default"] = round(time.perf_counter() - t0, 3)
             row["sqnr_db_default"] = round(_sqnr(fpath, tmp / f"{name}.q.onnx", held), 2)
             # interpreter vs onnxruntime on the same QDQ model, batch 256; each engine's
