@@ -471,10 +471,11 @@ def test_fused_double_rounding_on_both_rounding_steps_ties(shift, y_zp):
     assert np.array_equal(got.astype(np.int64), want)
 
 
-@pytest.mark.parametrize("hw, k", [((1, 50), (1, 50)), ((6, 6), (6, 6)), ((7, 9), (2, 4)), ((4, 6), (1, 3))])
+@pytest.mark.parametrize("hw, k", [((1, 50), (1, 50)), ((6, 6), (6, 6)), ((8, 8), (8, 8)), ((7, 9), (2, 4)), ((4, 6), (1, 3))])
 def test_maxpool_tiles_equal_taps(hw, k):
-    """Non-overlapping windows take the one-reduction path; maxpool_taps is the definition
-    (here including rows and columns that fit no whole window, dropped by both)."""
+    """A global pool of many taps takes the one-reduction path, other windows the taps;
+    maxpool_taps is the definition (here including rows and columns that fit no whole
+    window, dropped by both)."""
     x = np.random.default_rng(sum(hw)).integers(-128, 128, size=(3, 5) + hw, dtype=np.int8)
     p = {"kernel": list(k), "strides": list(k), "pads": [0, 0, 0, 0], "dilations": [1, 1]}
     got = K.maxpool(x, p)

@@ -1150,12 +1150,13 @@ def lut_runner(plan: LutPlan, biased_in: bool = False, biased_out: bool = False)
 
 
 def maxpool(x, p):
-    """Non-overlapping windows (stride = kernel, no padding, no dilation: a global pool
-    among them) as one reduction over a tiled view, else maxpool_taps; the same maxima."""
+    """A global pool of many taps (the window is the whole plane, no padding) as one
+    reduction over each contiguous plane, else maxpool_taps; the same maxima. (A reduction
+    over a tiled view of small windows measured 10-20x slower than the taps' maxima.)"""
     (kh, kw), n, c, h, w = p["kernel"], *x.shape
-    if not any(p["pads"]) and list(p["strides"]) == [kh, kw] and list(p["dilations"]) == [1, 1]:
-        ho, wo = h // kh, w // kw  # _out_size's floor with stride = kernel
-        return x[:, :, :ho * kh, :wo * kw].reshape(n, c, ho, kh, wo, kw).max(axis=(3, 5))
+    if (not any(p["pads"]) and (kh, kw) == (h, w) and kh * kw >= 32 and list(p["dilations"]) == [1, 1]
+            and x.flags.c_contiguous):
+        return x.reshape(n, c, 1, h * w).max(axis=3, keepdims=True)
     return maxpool_taps(x, p)
 
 
