@@ -535,6 +535,28 @@ def conv_planned(x, plan: _Gemm, weight_shape, p):
     return _uncol(y.transpose(1, 0, 2), out_hw, pitch, copy=True)
 
 
+def _bound_requant(rq, shape):
+    """run(acc, y): the requantized values of the accumulators `acc` (of `shape`), biased
+    (y + 128), into the uint8 array y, with the buffers made once: the int64 epilogue, or
+    the fused float modes as _Requant.__call__ computes them (the conv runners' epilogue)."""
+    if rq.mode == "int64":
+        return rq.int64_epilogue(shape)
+    f, cst, ramp = rq._tiles(shape)
+    u = np.empty(shape, np.float64)
+    r = np.empty(shape, np.float64) if ramp is not None else None
+    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+
+    def run(acc: np.ndarray, y: np.ndarray) -> None:
+        np.multiply(acc, f, u)
+        np.add(u, cst, u)
+        if r is not None:
+            _clip(u, ramp[0], ramp[1], r)
+            np.add(u, r, u)
+        _clip(u, lo, hi, u)
+        y[...] = u
+    return run
+
+
 def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False):
     """`run(x, out)`: conv_planned of an int8 x (any shape of x_shape's size; p["x_shape4"]
     is its 4-D view) into the int8 array `out` of the (N, Co, Ho, Wo) result, with every
@@ -566,16 +588,12 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
         acc_t = np.empty((g, n * length, plan.wmat.shape[1]), plan.dtype)
         transposed = (cols_g.transpose(0, 2, 1), plan.wmat.transpose(0, 2, 1), acc_t, acc_t.transpose(0, 2, 1))
     acc3 = acc.reshape(co, n, length)
-    i64 = rq.int64_epilogue(acc3.shape) if rq.mode == "int64" else None
-    f, cst, ramp = (None, None, None) if i64 else rq._tiles(acc3.shape)
-    u = None if i64 else np.empty(acc3.shape, np.float64)
-    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
-    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    requant = _bound_requant(rq, acc3.shape)
     y = np.empty((co, n, length), np.uint8)
     y_t = y.transpose(1, 0, 2)
     whole = length == ho * wo  # no columns past the right edge to drop
     x4, wmat = (n, c, h, w), plan.wmat
-    matmul, multiply, add, xor, clip = np.matmul, np.multiply, np.add, np.bitwise_xor, _clip
+    matmul, xor = np.matmul, np.bitwise_xor
 
     def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
         if padded is not None:
@@ -590,16 +608,7 @@ def conv_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = False)
         else:
             matmul(transposed[0], transposed[1], transposed[2])
             acc[...] = transposed[3]
-        if i64 is not None:
-            i64(acc3, y)
-        else:
-            multiply(acc3, f, u)  # as _Requant.__call__, fused modes
-            add(u, cst, u)
-            if r is not None:
-                clip(u, ramp[0], ramp[1], r)
-                add(u, r, u)
-            clip(u, lo, hi, u)
-            y[...] = u
+        requant(acc3, y)
         if not biased_out:
             xor(y, 0x80, y)
         o = out.view(np.uint8).reshape(n, co, ho, wo)
@@ -648,15 +657,11 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
                                                   writeable=False)
         wk = np.ascontiguousarray(wm)
     acc3 = acc.reshape(c, n, hp * wp)
-    i64 = rq.int64_epilogue(acc3.shape) if rq.mode == "int64" else None
-    f, cst, ramp = (None, None, None) if i64 else rq._tiles(acc3.shape)
-    u = None if i64 else np.empty(acc3.shape, np.float64)
-    r = np.empty(acc3.shape, np.float64) if ramp is not None else None
-    lo, hi = np.float64(rq.act_min + 128), np.float64(rq.act_max + 128)
+    requant = _bound_requant(rq, acc3.shape)
     y = np.empty((c, n, hp * wp), np.uint8)
     y4 = y.reshape(c, n, hp, wp)[:, :, :ho, :wo].transpose(1, 0, 2, 3)
     x3, x4 = (n, c, hp * wp), (n, c, h, w)
-    multiply, add, xor, clip = np.multiply, np.add, np.bitwise_xor, _clip
+    multiply, add, xor = np.multiply, np.add, np.bitwise_xor
 
     def run(x: np.ndarray, out: np.ndarray) -> np.ndarray:
         if padded is not None:
@@ -671,16 +676,7 @@ def depthwise_runner(plan: _Gemm, weight_shape, p, x_shape, biased_out: bool = F
             for tap, col in taps[1:]:
                 multiply(tap, col, term)
                 add(head, term, head)
-        if i64 is not None:
-            i64(acc3, y)
-        else:
-            multiply(acc3, f, u)  # as _Requant.__call__, fused modes
-            add(u, cst, u)
-            if r is not None:
-                clip(u, ramp[0], ramp[1], r)
-                add(u, r, u)
-            clip(u, lo, hi, u)
-            y[...] = u
+        requant(acc3, y)
         if not biased_out:
             xor(y, 0x80, y)
         out.view(np.uint8).reshape(n, c, ho, wo)[...] = y4
