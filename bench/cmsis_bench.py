@@ -74,7 +74,7 @@ def run(cmsis_dir: str | None = None) -> list[Table | str]:
         for name in m55_kernels.SHAPES:
             prog, total, per_step = edgevio_counts(m55_kernels.quantized_model(name, work), work / f"b_{name}")
             layers.append((LABELS[name], prog, total, per_step))
-        csa_q = testmodels.qdq_zoo_model("seed000_csa", work / "models")
+        csa_q = testmodels.qdq_zoo_model("seed000_csa", work / "models", output_bits=8)  # CMSIS-NN's kernels are int8
         csa_prog, csa_total, csa_steps = edgevio_counts(csa_q, work / "b_csa")
 
         cm = None

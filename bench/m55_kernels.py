@@ -106,7 +106,7 @@ def measure_zoo(name: str = "seed000_csa", work: str | Path | None = None) -> di
 
     with tempfile.TemporaryDirectory(prefix="edgevio-m55-") as tmp:
         w = Path(work) if work else Path(tmp)
-        rep = _run(testmodels.qdq_zoo_model(name, w / "models"), w / f"b_{name}")
+        rep = _run(testmodels.qdq_zoo_model(name, w / "models", output_bits=8), w / f"b_{name}")
     by_op: dict[str, float] = {}
     for r in rep["profile"]:
         by_op[r["op"]] = by_op.get(r["op"], 0.0) + r["instructions"]

@@ -385,9 +385,10 @@ def random_program(seed: int, rounding: str = "double", branches: int = 14) -> P
     return b.program(["x"], outs)
 
 
-def qdq_zoo_model(name: str, workdir, n_calib: int = 32, method: str = "minmax"):
+def qdq_zoo_model(name: str, workdir, n_calib: int = 32, method: str = "minmax", output_bits: int = 16):
     """A zoo model exported (edgevio.export, parity-checked), calibrated on standard normal
-    inputs (seed 0) and quantized with edgevio quantize; returns the .q.onnx path."""
+    inputs (seed 0) and quantized with edgevio quantize (`output_bits` 8: all int8, as the
+    CMSIS-NN comparison needs); returns the .q.onnx path."""
     from pathlib import Path
 
     from edgevio import export, fileio
@@ -395,12 +396,14 @@ def qdq_zoo_model(name: str, workdir, n_calib: int = 32, method: str = "minmax")
 
     workdir = Path(workdir)
     workdir.mkdir(parents=True, exist_ok=True)
-    fp, calib, q = workdir / f"{name}.onnx", workdir / f"{name}.calib.npz", workdir / f"{name}.q.onnx"
+    q_name = f"{name}.q.onnx" if output_bits == 16 else f"{name}.out{output_bits}.q.onnx"
+    fp, calib, q = workdir / f"{name}.onnx", workdir / f"{name}.calib.npz", workdir / q_name
     if not q.is_file():
         export.export(name, fp)
         feeds = export.example_inputs(export.load(name).model)
         rng = np.random.default_rng(0)
         fileio.write_npz(calib, {k: rng.standard_normal((n_calib,) + v.shape[1:]).astype(np.float32)
                                  for k, v in feeds.items()})
-        quantize(fp, calib, q, method=method, sqnr=False, bias_correction="off")  # fixed numerics: the goldens
+        quantize(fp, calib, q, method=method, sqnr=False, bias_correction="off",  # fixed numerics: the goldens
+                 output_bits=output_bits)
     return q
