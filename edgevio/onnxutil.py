@@ -276,3 +276,13 @@ def set_input_shapes(model: onnx.ModelProto, shapes: dict[str, tuple[int, ...]],
     for o in out.graph.output:
         o.type.tensor_type.ClearField("shape")
     return out
+
+
+def producers_consumers(model: onnx.ModelProto) -> tuple[dict[str, onnx.NodeProto], dict[str, list[onnx.NodeProto]]]:
+    """Tensor name -> the node that writes it, and -> the nodes that read it (graph order)."""
+    producer = {o: n for n in model.graph.node for o in n.output}
+    consumers: dict[str, list[onnx.NodeProto]] = {}
+    for n in model.graph.node:
+        for i in n.input:
+            consumers.setdefault(i, []).append(n)
+    return producer, consumers

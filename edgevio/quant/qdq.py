@@ -26,7 +26,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from edgevio.errors import UserError
-from edgevio.onnxutil import attr, attr_str, graph_inputs, node_label
+from edgevio.onnxutil import attr, attr_str, graph_inputs, node_label, producers_consumers
 
 ELEMENTWISE_UNARY = {"Relu", "Clip", "LeakyRelu", "HardSwish", "HardSigmoid", "Sigmoid", "Tanh", "Elu", "Gelu",
                      "Softplus", "Exp", "Neg", "Abs", "Sign"}
@@ -119,11 +119,7 @@ def int16_tensors(model: onnx.ModelProto, carried: dict[str, bool], qparams: dic
                   ) -> tuple[list[str], dict[str, str]]:
     """The tensors output_bits 16 makes int16 (in graph order), and for each graph output left
     int8 the reason. A tensor is widened only when the int16 chain is its only reader."""
-    producer = {o: n for n in model.graph.node for o in n.output}
-    consumers: dict[str, list] = {}
-    for n in model.graph.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    producer, consumers = producers_consumers(model)
     outputs = {o.name for o in model.graph.output}
     consts = {i.name: i for i in model.graph.initializer}
     consts.update({n.output[0]: attr(n, "value", None) for n in model.graph.node if n.op_type == "Constant"})

@@ -20,7 +20,7 @@ import onnx
 
 from edgevio import fileio
 from edgevio.errors import UserError
-from edgevio.onnxutil import graph_inputs, initializers, load_model, set_input_shapes
+from edgevio.onnxutil import graph_inputs, initializers, load_model, producers_consumers, set_input_shapes
 from edgevio.quant import adaround, biascorr, calibrate, equalize, layers, qdq
 from edgevio.quant.prepare import prepare
 
@@ -73,11 +73,7 @@ def assign_qparams(model: onnx.ModelProto, carried: dict[str, bool], stats, meth
     """`methods` (--method auto) names each tensor's range method."""
     ranges = {t: calibrate.range_for(s, methods[t] if methods else method, percentile) for t, s in stats.items()}
     qp = {t: qdq.qparams_from_range(*r, what=f"tensor {t!r}") for t, r in ranges.items()}
-    producer = {o: n for n in model.graph.node for o in n.output}
-    consumers: dict[str, list] = {}
-    for n in model.graph.node:
-        for i in n.input:
-            consumers.setdefault(i, []).append(n)
+    producer, consumers = producers_consumers(model)
     outputs = {o.name for o in model.graph.output}
     fused: dict[str, str] = {}  # producer output -> the Relu/Clip output whose range it takes
     for node in model.graph.node:
