@@ -146,6 +146,17 @@ def _versus_ort(fpath, cpath, calib, inp, held, tmp, method) -> dict:
             "centered_sqnr_db": centered, "ort_centered_sqnr_db": ort_centered}
 
 
+def _model_data(name: str, tmp: Path, n_cal: int, n_held: int):
+    """A model's float ONNX in tmp, its input name, the calibration set (in memory and as
+    .npz) and the held-out set: the same seeds for every table."""
+    fpath = tmp / f"{name}.onnx"
+    inp, shape = _export(name, fpath)
+    calib = _data(inp, shape, n_cal, 0)
+    cpath = tmp / f"{name}.calib.npz"
+    fileio.write_npz(cpath, calib)
+    return fpath, inp, calib, cpath, _data(inp, shape, n_held, 1)
+
+
 def run(quick: bool = False) -> list[dict]:
     from edgevio.lower.from_qdq import lower_qdq
     from edgevio.quant.quantize import quantize
@@ -156,12 +167,7 @@ def run(quick: bool = False) -> list[dict]:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in MODELS:
-            fpath = tmp / f"{name}.onnx"
-            inp, shape = _export(name, fpath)
-            calib = _data(inp, shape, n_cal, 0)
-            cpath = tmp / f"{name}.calib.npz"
-            fileio.write_npz(cpath, calib)
-            held = _data(inp, shape, n_held, 1)
+            fpath, inp, calib, cpath, held = _model_data(name, tmp, n_cal, n_held)
             row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held}
             for method in ("minmax", "percentile"):
                 r = _versus_ort(fpath, cpath, calib, inp, held, tmp, method)
@@ -179,7 +185,7 @@ def run(quick: bool = False) -> list[dict]:
             # interpreter vs onnxruntime on the same QDQ model, batch 256; each engine's
             # session made once and run once before timing
             prog = lower_qdq(tmp / f"{name}.q.onnx")
-            batch = _data(inp, shape, 256, 2)
+            batch = _data(inp, calib[inp].shape[1:], 256, 2)
             xq = quantize_inputs(prog, batch)
             session = Session(prog)
             session.run(xq)
@@ -237,12 +243,7 @@ def run_methods(quick: bool = False, models=METHOD_MODELS, minmax: dict[str, dic
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp)
         for name in models:
-            fpath = tmp / f"{name}.onnx"
-            inp, shape = _export(name, fpath)
-            calib = _data(inp, shape, n_cal, 0)
-            cpath = tmp / f"{name}.calib.npz"
-            fileio.write_npz(cpath, calib)
-            held = _data(inp, shape, n_held, 1)
+            fpath, inp, calib, cpath, held = _model_data(name, tmp, n_cal, n_held)
             row = {"model": name, "calibration_samples": n_cal, "heldout_samples": n_held,
                    **output_caps(fpath, calib, held)}
             ref = run_onnxruntime(fpath, held)
