@@ -292,7 +292,8 @@ def test_two_workers_on_postgresql_lose_and_duplicate_no_trial(tmp_path, postgre
     assert code == 0, text
     trials = states(postgres_url)
     assert [t.number for t in trials] == [0, 1, 2, 3]
-    assert all(t.state.name == "COMPLETE" for t in trials)
+    # finished, none lost: which trial the median pruner stops depends on the order the two workers finish in
+    assert all(t.state.name in ("COMPLETE", "PRUNED") for t in trials), [t.state.name for t in trials]
     assert len({t._trial_id for t in trials}) == 4
     assert "4 trials finished" in text
 
